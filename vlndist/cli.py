@@ -1,0 +1,173 @@
+"""The ``vlndist`` command line. Every subcommand has ``--help``; bad input exits non-zero with a message
+that names the file, the record or the value that was wrong."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+DEFAULT_WORLD = Path("data") / "synthetic"
+
+
+def _data_check(args) -> int:
+    from .data.check import check_data_dir
+
+    report = check_data_dir(args.data, args.split or None)
+    print(report.format())
+    return 0 if report.ok else 1
+
+
+def _data_synth(args) -> int:
+    from .data.synth import SynthConfig, generate_world
+
+    config = SynthConfig() if args.scans is None else SynthConfig.with_scans(args.scans)
+    t = time.perf_counter()
+    stats = generate_world(Path(args.out), config, seed=args.seed, overwrite=args.overwrite)
+    print(f"wrote {args.out} in {time.perf_counter() - t:.2f} s")
+    _print_stats(stats)
+    return 0
+
+
+def _data_stats(args) -> int:
+    from .data.synth.stats import world_statistics
+
+    _print_stats(world_statistics(Path(args.data)))
+    return 0
+
+
+def _print_stats(stats: dict) -> None:
+    width = max((len(k) for k in stats), default=0)
+    for k, v in stats.items():
+        if isinstance(v, float):
+            v = f"{v:.2f}"
+        elif isinstance(v, dict):
+            v = ", ".join(f"{a}: {b:.2f}" if isinstance(b, float) else f"{a}: {b}" for a, b in v.items())
+        print(f"  {k:<{width}}  {v}")
+
+
+def _eval_file(args) -> int:
+    from . import metrics
+    from .data import DataDir
+    from .evaluation import json_summary, parse_results, score_results
+
+    data = DataDir(args.data)
+    path = Path(args.results)
+    if not path.is_file():
+        raise FileNotFoundError(f"results file not found: {path}")
+    results = parse_results(path.read_bytes(), str(path))
+    summary, _ = score_results(data, args.split, results, str(path), allow_missing=args.allow_missing)
+    print(metrics.format_table(summary))
+    if args.json:
+        print(json_summary(summary))
+    return 0
+
+
+def _baseline(args) -> int:
+    from . import metrics
+    from .baselines import make_agent, run_agent
+    from .data import DataDir
+    from .evaluation import episode_record, json_summary, write_results
+
+    data = DataDir(args.data)
+    walks = run_agent(data, args.split, make_agent(args.agent, data), seed=args.seed, limit=args.limit)
+    episodes = {e.instr_id: e for e in data.episodes(args.split)}
+    summary = metrics.pool([episode_record(data, episodes[i], w) for i, w in walks.items()])
+    print(f"{args.agent} agent on {args.split}:")
+    print(metrics.format_table(summary))
+    if args.results:
+        write_results(Path(args.results), {i: [data.scan(episodes[i].scan).viewpoint_ids[v] for v in w]
+                                           for i, w in walks.items()})
+    if args.json:
+        print(json_summary(summary))
+    return 0
+
+
+def _quickstart(args) -> int:
+    """The main job at this stage: the synthetic world, its statistics, and the floors and ceiling."""
+    from . import metrics
+    from .baselines import make_agent, run_agent
+    from .data import DataDir
+    from .data.synth import SynthConfig, generate_world
+    from .data.synth.stats import world_statistics
+    from .evaluation import episode_record
+
+    out = Path(args.out)
+    t = time.perf_counter()
+    generate_world(out, SynthConfig(), seed=args.seed, overwrite=True)
+    print(f"== synthetic world (seed {args.seed}) written to {out} in {time.perf_counter() - t:.2f} s")
+    _print_stats(world_statistics(out))
+    data = DataDir(out)
+    episodes = {e.instr_id: e for e in data.episodes(args.split)}
+    rows = []
+    for name in ("shortest", "random", "rules"):
+        walks = run_agent(data, args.split, make_agent(name, data), seed=args.seed)
+        rows.append((name, metrics.pool([episode_record(data, episodes[i], w) for i, w in walks.items()])))
+    print(f"\n== baseline agents on {args.split} ({len(episodes)} instructions)")
+    print(metrics.format_rows(rows))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="vlndist", description=__import__("vlndist").__doc__)
+    p.add_argument("--version", action="version", version=f"vlndist {__import__('vlndist').__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    q = sub.add_parser("quickstart", help="generate the synthetic world and print its statistics and baselines",
+                       description=_quickstart.__doc__)
+    q.add_argument("--out", default=str(DEFAULT_WORLD), help="where to write the world (default: %(default)s)")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--split", default="val_unseen")
+    q.set_defaults(func=_quickstart)
+
+    d = sub.add_parser("data", help="validate, generate and describe R2R-format data directories")
+    dsub = d.add_subparsers(dest="data_command", metavar="ACTION", required=True)
+    c = dsub.add_parser("check", help="validate a data directory and print its counts")
+    c.add_argument("--data", required=True, help="an R2R-format data directory")
+    c.add_argument("--split", action="append", help="check only these splits (repeatable)")
+    c.set_defaults(func=_data_check)
+    s = dsub.add_parser("synth", help="write the synthetic world in the R2R layout")
+    s.add_argument("--out", required=True, help="output directory (new, or a previous synthetic world)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--scans", type=int, default=None, help="number of houses in all (default: the generator's)")
+    s.add_argument("--overwrite", action="store_true", help="replace a previous synthetic world in --out")
+    s.set_defaults(func=_data_synth)
+    st = dsub.add_parser("stats", help="print the statistics of a data directory (synthetic or real)")
+    st.add_argument("--data", required=True)
+    st.set_defaults(func=_data_stats)
+
+    e = sub.add_parser("eval-file", help="score a results file in the standard R2R format")
+    e.add_argument("--data", required=True)
+    e.add_argument("--split", required=True)
+    e.add_argument("--results", required=True, help='[{"instr_id": ..., "trajectory": [[vp, heading, elev], ...]}]')
+    e.add_argument("--json", action="store_true", help="print one JSON object of the metrics as the last line")
+    e.add_argument("--allow-missing", action="store_true", help="score a subset of the split's instructions")
+    e.set_defaults(func=_eval_file)
+
+    b = sub.add_parser("baseline", help="run a reference agent (shortest, random, rules) on a split")
+    b.add_argument("--data", required=True)
+    b.add_argument("--split", required=True)
+    b.add_argument("--agent", choices=("shortest", "random", "rules"), required=True)
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--limit", type=int, default=None, help="only the first N instructions")
+    b.add_argument("--results", help="also write the trajectories in the standard results format")
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=_baseline)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .data import DataError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (DataError, FileNotFoundError, KeyError, ValueError) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"vlndist: error: {msg}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
