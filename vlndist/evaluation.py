@@ -20,8 +20,7 @@ def episode_record(data: DataDir, episode: Episode, walk: list[int]) -> dict:
     scan, gold = data.resolve(episode)
     if episode.distance is None:
         raise DataError(data.root, "cannot score a test-split episode (no gold path)", f"instr_id {episode.instr_id}")
-    rec = metrics.episode_metrics(scan.distances, walk, gold)
-    rec.update(metrics.episode_analysis(scan.distances, walk, gold))
+    rec = metrics.episode_record(scan.distances, walk, gold)
     rec["instr_id"] = episode.instr_id
     return rec
 

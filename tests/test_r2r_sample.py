@@ -1,0 +1,82 @@
+"""The data layer on the real R2R sample (../shared/data/r2r or VLNDIST_R2R_DIR; skipped when absent)."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from vlndist.cli import main
+from vlndist.data import DataDir
+
+pytestmark = pytest.mark.r2r
+
+
+def test_data_check_passes_on_the_sample(r2r, capsys):
+    assert main(["data", "check", "--data", str(r2r)]) == 0
+    out = capsys.readouterr().out
+    assert "scans: 61" in out and "OK" in out
+
+
+def test_every_instruction_loads(r2r):
+    data = DataDir(r2r)
+    assert len(data.episodes("train")) == 14039 and len(data.episodes("val_seen")) == 1021
+    assert len(data.episodes("dev_unseen")) == 1734
+    assert len({e.path_id for e in data.episodes("train_rest")}) == 4139
+    assert len({e.path_id for e in data.episodes("val_seen_rest")}) == 298
+    ep = data.episodes("train")[0]
+    assert ep.instr_id == f"{ep.path_id}_0"
+
+
+def test_avast_order_reproduces_the_expert_actions(r2r):
+    """Gold paths in the AVAST candidate order (STOP = 0, then neighbours by |absolute heading|) give
+    exactly the action indices of the AVAST repository's expert file."""
+    data = DataDir(r2r)
+    expert = {}
+    for line in (r2r / "avast" / "expert_train_val_seen.tsv").read_text().splitlines():
+        pid, acts = line.split("\t")
+        expert[int(pid)] = [int(a) for a in acts.split()]
+    paths = {e.path_id: e for e in data.episodes("train") + data.episodes("val_seen")}
+    assert len(paths) == len(expert) == 5015
+    mismatches = 0
+    for pid, ep in paths.items():
+        scan, idx = data.resolve(ep)
+        actions = [scan.avast_order(a).tolist().index(b) + 1 for a, b in zip(idx[:-1], idx[1:])] + [0]
+        mismatches += actions != expert[pid]
+    assert mismatches == 0
+
+
+def test_shortest_path_results_score_perfectly(r2r, tmp_path, capsys):
+    results = tmp_path / "shortest.json"
+    assert main(["baseline", "--data", str(r2r), "--split", "val_seen", "--agent", "shortest",
+                 "--results", str(results)]) == 0
+    capsys.readouterr()
+    assert main(["eval-file", "--data", str(r2r), "--split", "val_seen", "--results", str(results), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["n"] == 1021
+    assert summary["sr"] == 1.0 and summary["spl"] == pytest.approx(1.0) and summary["ne"] == 0.0
+    assert summary["ndtw"] == pytest.approx(1.0) and summary["cls"] == pytest.approx(1.0)
+    assert set(summary) >= {"sr", "ne", "tl", "spl", "osr", "ndtw", "sdtw", "cls", "n"}
+
+
+def _copy_with_annotations(r2r, tmp_path, mutate):
+    root = tmp_path / "r2r"
+    (root / "annotations").mkdir(parents=True)
+    os.symlink(r2r / "connectivity", root / "connectivity")
+    text = (r2r / "annotations" / "R2R_val_seen.json").read_text()
+    (root / "annotations" / "R2R_val_seen.json").write_text(mutate(text))
+    return root
+
+
+def test_malformed_copies_fail_with_named_errors(r2r, tmp_path, capsys):
+    truncated = _copy_with_annotations(r2r, tmp_path / "t", lambda t: t[: len(t) // 2])
+    assert main(["data", "check", "--data", str(truncated)]) == 1
+    assert "R2R_val_seen.json: not valid JSON" in capsys.readouterr().out
+
+    first = json.loads((r2r / "annotations" / "R2R_val_seen.json").read_text())[0]
+    bad_vp = first["path"][1]
+    unknown = _copy_with_annotations(r2r, tmp_path / "u", lambda t: t.replace(bad_vp, "0" * 32, 1))
+    assert main(["data", "check", "--data", str(unknown)]) == 1
+    out = capsys.readouterr().out
+    assert f"[path_id {first['path_id']}]: unknown viewpoint '{'0' * 32}'" in out
