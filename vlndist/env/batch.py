@@ -70,21 +70,55 @@ class BatchEnv:
 
     # --- set-up ---------------------------------------------------------------------------------------
     def _index_episodes(self) -> None:
+        """Per-episode arrays, and per gold path a table of the distances from every viewpoint of its
+        scan to each gold viewpoint: a move's DTW costs and distance to the goal are one gather."""
         w, eps = self.world, self.episodes
         gold = [[w.global_index(e.scan, v) for v in e.path] for e in eps]
-        self.R = max(len(g) for g in gold)
-        self.ep_gold = np.array([g + [g[-1]] * (self.R - len(g)) for g in gold], dtype=np.int64)
+        self.R = R = max(len(g) for g in gold)
+        self.ep_gold = np.array([g + [g[-1]] * (R - len(g)) for g in gold], dtype=np.int64)
         self.ep_len = np.array([len(g) for g in gold], dtype=np.int64)
         self.ep_start = self.ep_gold[:, 0].copy()
         self.ep_goal = self.ep_gold[np.arange(len(eps)), self.ep_len - 1]
         self.ep_heading = np.array([e.heading for e in eps])
         self.ep_shortest = w.dist(self.ep_start, self.ep_goal)
+        paths: dict[tuple, int] = {}
+        self.ep_table = np.zeros(len(eps), dtype=np.int64)
+        blocks, off = [], 0
+        for i, g in enumerate(self.ep_gold.tolist()):
+            key = tuple(g)
+            if key not in paths:
+                s = int(w.vp_scan[g[0]])
+                local = w.vp_local[np.asarray(g)]
+                blocks.append(np.ascontiguousarray(w.scans[s].distances[:, local]).ravel())
+                paths[key] = off - int(w.offset[s]) * R  # indexed by global viewpoint
+                off += len(blocks[-1])
+            self.ep_table[i] = paths[key]
+        self.gold_table = np.concatenate(blocks)
         if self.vocab is not None:
             self.ep_tokens = self.vocab.encode_batch([e.instruction for e in eps])[0]
+        # panoramic candidate tables per viewpoint, already in the action layout (STOP last or first)
+        G, C, D = w.num_viewpoints, self.C, w.max_degree
+        avast = self.config.candidate_order == "avast"
+        nb, slot = (w.nbr_avast, w.avast_slot) if avast else (w.nbr, np.broadcast_to(np.arange(D), (G, D)))
+        keep = min(D, C - 1)
+        self.pan_nvalid = np.minimum(w.degree, C - 1)
+        self.pan_dropped = w.degree - self.pan_nvalid
+        first = 1 if avast else 0
+        self.pan_cand = np.full((G, C), -1, dtype=np.int64)
+        self.pan_slot = np.full((G, C), -1, dtype=np.int64)
+        self.pan_cand[:, first:first + keep] = nb[:, :keep]
+        self.pan_slot[:, first:first + keep] = np.where(nb[:, :keep] >= 0, slot[:, :keep], -1)
+        rows = np.arange(G)[:, None]
+        ok = self.pan_slot >= 0
+        self.pan_heading = np.where(ok, w.nbr_heading[rows, np.maximum(self.pan_slot, 0)], 0.0)
+        self.pan_elevation = np.where(ok, w.nbr_elevation[rows, np.maximum(self.pan_slot, 0)], 0.0).astype(np.float32)
+        self.pan_mask = np.arange(C)[None, :] <= self.pan_nvalid[:, None]
 
     def _alloc(self) -> None:
         B, N, T, R = self.B, self.N, self.T, self.R
         self.ep = np.zeros(B, dtype=np.int64)
+        self.table = np.zeros(B, dtype=np.int64)  # offset of the slot's gold distance table
+        self.glen = np.ones(B, dtype=np.int64)
         self.cur = np.zeros(B, dtype=np.int64)
         self.heading = np.zeros(B)
         self.steps = np.zeros(B, dtype=np.int64)
@@ -100,6 +134,7 @@ class BatchEnv:
         self.traj = np.zeros((B, T), dtype=np.int64)  # node walked at each time step
         self.traj_len = np.zeros(B, dtype=np.int64)
         self.tl = np.zeros(B)
+        self.goal_dist = np.zeros(B)
         self.min_goal = np.zeros(B)
         self.backtracks = np.zeros(B, dtype=np.int64)
         self.in_run = np.zeros(B, dtype=bool)
@@ -109,6 +144,8 @@ class BatchEnv:
         self.prev_full = np.zeros(B)
         self.prev_tree = np.zeros(B)
         self._ar = np.arange(B)
+        self._jr = np.arange(R)
+        self._cand_slot = np.full((B, self.C), -1, dtype=np.int64)
 
     # --- episode stream -------------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> dict:
@@ -122,6 +159,10 @@ class BatchEnv:
         return self.obs
 
     def _next_episodes(self, n: int) -> np.ndarray:
+        if self._cursor + n <= len(self._order):
+            out = self._order[self._cursor:self._cursor + n]
+            self._cursor += n
+            return out
         out = np.empty(n, dtype=np.int64)
         for i in range(n):
             if self._cursor >= len(self._order):
@@ -135,17 +176,18 @@ class BatchEnv:
     def _start(self, b: np.ndarray, episodes: np.ndarray | None = None) -> None:
         ep = self._next_episodes(len(b)) if episodes is None else episodes
         self.ep[b] = ep
-        start, goal = self.ep_start[ep], self.ep_goal[ep]
+        self.table[b] = self.ep_table[ep]
+        self.glen[b] = self.ep_len[ep]
+        start = self.ep_start[ep]
         self.cur[b], self.heading[b] = start, self.ep_heading[ep]
-        self.steps[b] = self.time[b] = 0
+        self.steps[b] = 0
+        self.time[b] = 0
         self.t_parent[b] = -1
         self.t_vp[b] = -1
         self.t_vp[b, 0] = start
-        self.t_depth[b] = 0
         self.t_recency[b] = -1
         self.t_recency[b, 0] = 0
         self.t_anc[b] = False
-        self.t_cum[b] = 0.0
         self.t_size[b] = 1
         self.ptr[b] = 0
         self.traj[b, 0] = 0
@@ -153,32 +195,38 @@ class BatchEnv:
         self.tl[b] = 0.0
         self.backtracks[b] = 0
         self.in_run[b] = False
-        d0 = self.world.dist(start, goal)
-        self.min_goal[b] = d0
         row0 = np.full((len(b), self.R + 1), INF)
         row0[:, 0] = 0.0
-        root = self._dtw_step(row0, b, start)
+        cost = self._gold_cost(b, start)
+        root = self._dtw_step(row0, cost)
         self.full_row[b] = root
         if self.node_row is not None:
             self.node_row[b, 0] = root
+        self.goal_dist[b] = self.min_goal[b] = cost[np.arange(len(b)), self.glen[b] - 1]
         if self.config.forced_errors:
             self._force_errors(b)
-        self.prev_dist[b] = self.world.dist(self.cur[b], goal)
+        self.prev_dist[b] = self.goal_dist[b]
         self.prev_full[b] = self._ndtw(self.full_row[b], b)
         self.prev_tree[b] = self._tree_ndtw(b)
 
     # --- the move primitive ---------------------------------------------------------------------------
-    def _dtw_step(self, prev: np.ndarray, b: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """The DTW row after appending viewpoint x to the prediction (rows hold D[i, 0..R])."""
-        cost = self.world.dist(x[:, None], self.ep_gold[self.ep[b]])
+    def _gold_cost(self, b: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """(len(b), R) distances from global viewpoints x to each gold viewpoint of slots b."""
+        base = self.table[b] + x * self.R
+        return self.gold_table[base[:, None] + self._jr]
+
+    def _dtw_step(self, prev: np.ndarray, cost: np.ndarray) -> np.ndarray:
+        """The DTW row after appending one viewpoint (with costs ``cost``) to the prediction; rows hold
+        D[i, 0..R] with D[0, 0] = 0 (Ilharco et al. 2019)."""
         new = np.empty_like(prev)
         new[:, 0] = INF
+        best = np.minimum(prev[:, 1:], prev[:, :-1])
         for j in range(1, self.R + 1):
-            new[:, j] = cost[:, j - 1] + np.minimum(np.minimum(prev[:, j], prev[:, j - 1]), new[:, j - 1])
+            new[:, j] = cost[:, j - 1] + np.minimum(best[:, j - 1], new[:, j - 1])
         return new
 
     def _ndtw(self, rows: np.ndarray, b: np.ndarray) -> np.ndarray:
-        n = self.ep_len[self.ep[b]]
+        n = self.glen[b]
         return np.exp(-rows[np.arange(len(b)), n] / (n * M.SUCCESS_DISTANCE))
 
     def _tree_ndtw(self, b: np.ndarray) -> np.ndarray:
@@ -186,22 +234,27 @@ class BatchEnv:
             return np.zeros(len(b))
         return self._ndtw(self.node_row[b, self.ptr[b]], b)
 
-    def _advance(self, b: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """Move slots b from their current viewpoint along an edge to x; returns True where the move
-        went to the pointer's parent (a backtracking step)."""
+    def _advance(self, b: np.ndarray, x: np.ndarray, slot: np.ndarray | None = None) -> np.ndarray:
+        """Move slots b from their current viewpoint along an edge to x (``slot``: x's position in the
+        current viewpoint's neighbour row, when known); returns True where the move went to the
+        pointer's parent (a backtracking step)."""
         w = self.world
         p = self.ptr[b]
         cur = self.cur[b]
-        slot = np.argmax(w.nbr[cur] == x[:, None], axis=1)
+        if slot is None:
+            slot = np.argmax(w.nbr[cur] == x[:, None], axis=1)
         length = w.nbr_len[cur, slot]
         self.heading[b] = w.nbr_heading[cur, slot]
-        par = self.t_parent[b, p]
-        is_parent = (par >= 0) & (self.t_vp[b, np.maximum(par, 0)] == x)
-        kids = (self.t_parent[b] == p[:, None]) & (self.t_vp[b] == x[:, None])
-        is_child = kids.any(axis=1) & ~is_parent
+        tp, tv = self.t_parent[b], self.t_vp[b]
+        m = np.arange(len(b))
+        par = tp[m, p]
+        is_parent = (par >= 0) & (tv[m, np.maximum(par, 0)] == x)
+        kids = (tp == p[:, None]) & (tv == x[:, None])
         child = np.argmax(kids, axis=1)
-        new = ~is_parent & ~is_child
+        is_child = kids[m, child] & ~is_parent
+        new = ~(is_parent | is_child)
         nxt = np.where(is_parent, par, child)
+        cost = self._gold_cost(b, x)
         if new.any():
             bn, pn, n = b[new], p[new], self.t_size[b[new]]
             self.t_parent[bn, n] = pn
@@ -211,7 +264,7 @@ class BatchEnv:
             self.t_anc[bn, n, pn] = True
             self.t_cum[bn, n] = self.t_cum[bn, pn] + length[new]
             if self.node_row is not None:
-                self.node_row[bn, n] = self._dtw_step(self.node_row[bn, pn], bn, x[new])
+                self.node_row[bn, n] = self._dtw_step(self.node_row[bn, pn], cost[new])
             self.t_size[bn] = n + 1
             nxt[new] = n
         t = self.time[b] + 1
@@ -220,8 +273,10 @@ class BatchEnv:
         self.traj[b, self.traj_len[b]] = nxt
         self.traj_len[b] += 1
         self.tl[b] += length
-        self.full_row[b] = self._dtw_step(self.full_row[b], b, x)
-        self.min_goal[b] = np.minimum(self.min_goal[b], w.dist(x, self.ep_goal[self.ep[b]]))
+        self.full_row[b] = self._dtw_step(self.full_row[b], cost)
+        d = cost[m, self.glen[b] - 1]
+        self.goal_dist[b] = d
+        self.min_goal[b] = np.minimum(self.min_goal[b], d)
         self.cur[b] = x
         self.ptr[b] = nxt
         return is_parent
@@ -251,115 +306,117 @@ class BatchEnv:
             pick = np.argmax(score, axis=1)
             movable = nb[np.arange(len(b)), pick] >= 0
             walked.append((b[movable], cur[movable]))
-            self._advance(b[movable], nb[np.arange(len(b)), pick][movable])
+            self._advance(b[movable], nb[np.arange(len(b)), pick][movable], pick[movable])
         if self.config.forced_return:
             for bb, back in reversed(walked):
                 self._advance(bb, back)
 
     # --- stepping -------------------------------------------------------------------------------------
-    def step(self, actions) -> tuple[dict, np.ndarray, np.ndarray, list[dict]]:
+    def step(self, actions) -> tuple[dict, np.ndarray, np.ndarray, "Finished"]:
         a = np.asarray(actions)
-        if a.shape != (self.B,) or not np.issubdtype(a.dtype, np.integer):
+        if a.shape != (self.B,) or a.dtype.kind not in "iu":
             raise ValueError(f"actions must be {self.B} integers (one per env), got shape {a.shape} dtype {a.dtype}")
-        bad = (a < 0) | (a >= self.C)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"action {int(a[i])} of env {i} is outside 0..{self.C - 1}")
         obs = self.obs
-        masked = ~obs["action_mask"][self._ar, a]
-        if masked.any():
-            i = int(np.flatnonzero(masked)[0])
+        if a.min() < 0 or a.max() >= self.C:
+            i = int(np.flatnonzero((a < 0) | (a >= self.C))[0])
+            raise ValueError(f"action {int(a[i])} of env {i} is outside 0..{self.C - 1}")
+        if not obs["action_mask"][self._ar, a].all():
+            i = int(np.flatnonzero(~obs["action_mask"][self._ar, a])[0])
             n = int(obs["action_mask"][i].sum())
             raise ValueError(f"action {int(a[i])} of env {i} is masked: valid actions are {n} "
                              f"(0..{n - 1}, STOP = {int(obs['stop_index'][i])})")
         stop = a == obs["stop_index"]
         b = np.flatnonzero(~stop)
-        x = obs["candidates"][b, a[b]]
-        if self.tree_space and len(b):
-            y = obs["candidate_from_node"][b, a[b]]
-            transfer = y != self.ptr[b]
-            self.backtracks[b[transfer]] += 1
-            self._walk_up_to(b[transfer], y[transfer])
         if len(b):
-            went_back = self._advance(b, x)
+            ab = a[b]
+            x = obs["candidates"][b, ab]
+            slot = self._cand_slot[b, ab]
+            if self.tree_space:
+                y = obs["candidate_from_node"][b, ab]
+                transfer = y != self.ptr[b]
+                if transfer.any():
+                    self.backtracks[b[transfer]] += 1
+                    self._walk_up_to(b[transfer], y[transfer])
+            went_back = self._advance(b, x, slot)
             if not self.tree_space:
                 self.backtracks[b] += went_back & ~self.in_run[b]
                 self.in_run[b] = went_back
         self.steps += 1
         reward, done = self._rewards(stop)
-        finished = self._finish(np.flatnonzero(done)) if done.any() else []
+        finished = self._finish(np.flatnonzero(done)) if done.any() else Finished.empty()
         self.obs = self._observe()
         return self.obs, reward, done, finished
 
     def _rewards(self, stop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ar, cfg = self._ar, self.config
-        goal = self.ep_goal[self.ep]
-        d = self.world.dist(self.cur, goal)
-        full = self._ndtw(self.full_row, ar)
-        tree = self._tree_ndtw(ar)
+        d = self.goal_dist.copy()
         done = stop | (self.steps >= cfg.max_steps)
-        success = (d < M.SUCCESS_DISTANCE).astype(float)
+        success = d < M.SUCCESS_DISTANCE
         if cfg.reward == "distance":
-            step_r, end_r = self.prev_dist - d, success
-        elif cfg.reward == "ndtw":
-            step_r, end_r = full - self.prev_full, success + full
-        elif cfg.reward == "tree_ndtw":
-            step_r, end_r = tree - self.prev_tree, success + tree
-        else:  # combined
-            step_r = np.where(d < self.prev_dist, 1.0, -1.0) + (full - self.prev_full)
-            end_r = np.where(success > 0, 2.0 + 2.0 * full, -2.0)
+            step_r, end_r = self.prev_dist - d, success.astype(float)
+        else:
+            full = self._ndtw(self.full_row, ar)
+            if cfg.reward == "ndtw":
+                step_r, end_r = full - self.prev_full, success + full
+            elif cfg.reward == "tree_ndtw":
+                tree = self._tree_ndtw(ar)
+                step_r, end_r = tree - self.prev_tree, success + tree
+                self.prev_tree = tree
+            else:  # combined
+                step_r = np.where(d < self.prev_dist, 1.0, -1.0) + (full - self.prev_full)
+                end_r = np.where(success, 2.0 + 2.0 * full, -2.0)
+            self.prev_full = full
         reward = np.where(stop, 0.0, step_r) + np.where(done, end_r, 0.0)
-        self.prev_dist, self.prev_full, self.prev_tree = d, full, tree
+        self.prev_dist = d
         return reward, done
 
-    def _finish(self, b: np.ndarray) -> list[dict]:
+    def _finish(self, b: np.ndarray) -> "Finished":
         """Metrics of the episodes that end now (vectorised), then refill their slots."""
         ep = self.ep[b]
-        goal = self.ep_goal[ep]
-        ne = self.world.dist(self.cur[b], goal)
+        ne = self.goal_dist[b]
         sr = (ne < M.SUCCESS_DISTANCE).astype(float)
         short, tl = self.ep_shortest[ep], self.tl[b]
-        spl = np.where(sr > 0, np.where(np.maximum(short, tl) > 0, short / np.maximum(np.maximum(short, tl), 1e-12), 1.0), 0.0)
+        longest = np.maximum(short, tl)
+        spl = sr * np.where(longest > 0, short / np.where(longest > 0, longest, 1.0), 1.0)
         ndtw = self._ndtw(self.full_row[b], b)
-        out = []
-        for i, slot in enumerate(b.tolist()):
-            walk = self.t_vp[slot, self.traj[slot, :self.traj_len[slot]]]
-            m = {"ne": float(ne[i]), "sr": float(sr[i]), "osr": float(self.min_goal[slot] < M.SUCCESS_DISTANCE),
-                 "tl": float(tl[i]), "spl": float(spl[i]), "ndtw": float(ndtw[i]), "sdtw": float(ndtw[i] * sr[i]),
-                 "backtracks": int(self.backtracks[slot]), "steps": int(self.steps[slot])}
-            if self.config.full_metrics:
-                scan = self.world.scan_of(int(walk[0]))
-                local = self.world.local(walk)
-                gold = self.world.local(self.ep_gold[ep[i], :self.ep_len[ep[i]]])
-                full = M.episode_record(scan.distances, local.tolist(), gold.tolist())
-                full["backtracks"] = m["backtracks"]  # the env's own count (tree-space transfers)
-                m = {**full, "steps": m["steps"]}
-            out.append({"slot": slot, "instr_id": self.episodes[ep[i]].instr_id,
-                        "trajectory": self.world.ids[walk].tolist(), "metrics": m})
+        metrics = {"ne": ne, "sr": sr, "osr": (self.min_goal[b] < M.SUCCESS_DISTANCE).astype(float), "tl": tl,
+                   "spl": spl, "ndtw": ndtw, "sdtw": ndtw * sr, "backtracks": self.backtracks[b].copy(),
+                   "steps": self.steps[b].copy()}
+        n = self.traj_len[b]
+        walk = np.take_along_axis(self.t_vp[b], self.traj[b, : int(n.max())], axis=1)
+        done = Finished(self, b.copy(), ep.copy(), metrics, walk, n.copy())
         self._start(b)
-        return out
+        return done
 
     # --- observations ---------------------------------------------------------------------------------
     def _observe(self) -> dict:
-        cand, src, slot, n_valid = self._tree_candidates() if self.tree_space else self._panoramic_candidates()
-        B, C = self.B, self.C
-        avast = self.config.candidate_order == "avast"
-        stop_index = np.zeros(B, dtype=np.int64) if avast else n_valid
-        mask = np.arange(C)[None, :] <= n_valid[:, None]
-        w = self.world
-        src_vp = np.where(src >= 0, self.t_vp[self._ar[:, None], np.maximum(src, 0)], 0)
+        if self.tree_space:
+            cand, src, slot, n_valid = self._tree_candidates()
+            mask = np.arange(self.C)[None, :] <= n_valid[:, None]
+            ok = slot >= 0
+            ar = self._ar[:, None]
+            src_vp = self.t_vp[ar, np.maximum(src, 0)]
+            heading = np.where(ok, self.world.nbr_heading[src_vp, np.maximum(slot, 0)], 0.0)
+            elevation = np.where(ok, self.world.nbr_elevation[src_vp, np.maximum(slot, 0)], 0.0).astype(np.float32)
+        else:
+            cur = self.cur
+            cand, slot, n_valid = self.pan_cand[cur], self.pan_slot[cur], self.pan_nvalid[cur]
+            self.dropped_candidates += int(self.pan_dropped[cur].sum())
+            mask = self.pan_mask[cur]
+            ok = slot >= 0
+            src = np.where(ok, self.ptr[:, None], -1)
+            heading, elevation = self.pan_heading[cur], self.pan_elevation[cur]
         self._cand_slot = slot
-        safe_slot = np.maximum(slot, 0)
-        heading = np.where(cand >= 0, w.nbr_heading[src_vp, safe_slot] - self.heading[:, None], 0.0)
-        elevation = np.where(cand >= 0, w.nbr_elevation[src_vp, safe_slot], 0.0)
+        rel = np.where(ok, (heading - self.heading[:, None] + math.pi) % (2 * math.pi) - math.pi, 0.0)
+        stop_index = np.zeros(self.B, dtype=np.int64) if self.config.candidate_order == "avast" else n_valid
         obs = {
             "episode": self.ep.copy(),
             "viewpoint": self.cur.copy(),
             "heading": self.heading.copy(),
             "candidates": cand,
             "candidate_from_node": src,
-            "candidate_heading": ((heading + math.pi) % (2 * math.pi) - math.pi).astype(np.float32),
-            "candidate_elevation": elevation.astype(np.float32),
+            "candidate_heading": rel.astype(np.float32),
+            "candidate_elevation": elevation,
             "action_mask": mask,
             "stop_index": stop_index,
             "num_candidates": n_valid + 1,
@@ -376,32 +433,20 @@ class BatchEnv:
 
     def _layout(self, cand: np.ndarray, src: np.ndarray, slot: np.ndarray, valid: np.ndarray):
         """Compact valid candidates (kept in order) into C - 1 action slots plus STOP (last, or first for
-        the AVAST order); counts what did not fit."""
+        the AVAST order); counts what did not fit (the least recent via-nodes come last, so they drop)."""
         B, C = self.B, self.C
         order = np.argsort(~valid, axis=1, kind="stable")[:, : C - 1]
         n_all = valid.sum(axis=1)
         n_valid = np.minimum(n_all, C - 1)
         self.dropped_candidates += int((n_all - n_valid).sum())
-        take = np.arange(C - 1)[None, :] < n_valid[:, None]
-        pick = lambda a: np.where(take, np.take_along_axis(a, order, axis=1), -1)  # noqa: E731
-        c, s, sl = pick(cand), pick(src), pick(slot)
-        pad = np.full((B, 1), -1, dtype=np.int64)
-        if self.config.candidate_order == "avast":
-            c, s, sl = (np.concatenate([pad, a], axis=1) for a in (c, s, sl))
-        else:
-            c, s, sl = (np.concatenate([a, pad], axis=1) for a in (c, s, sl))  # STOP at index n_valid
-        return c, s, sl, n_valid
-
-    def _panoramic_candidates(self):
-        w = self.world
-        if self.config.candidate_order == "avast":
-            cand, slot = w.nbr_avast[self.cur], w.avast_slot[self.cur]
-        else:
-            cand = w.nbr[self.cur]
-            slot = np.broadcast_to(np.arange(w.max_degree), cand.shape)
-        valid = cand >= 0
-        src = np.where(valid, self.ptr[:, None], -1)
-        return self._layout(cand, src, np.where(valid, slot, -1), valid)
+        take = np.arange(order.shape[1])[None, :] < n_valid[:, None]
+        first = 1 if self.config.candidate_order == "avast" else 0
+        out = []
+        for a in (cand, src, slot):
+            c = np.full((B, C), -1, dtype=np.int64)
+            c[:, first:first + order.shape[1]] = np.where(take, np.take_along_axis(a, order, axis=1), -1)
+            out.append(c)
+        return out[0], out[1], out[2], n_valid
 
     def _tree_candidates(self):
         """Forward moves from the pointer, then from its k most recent ancestors (most recent first)."""
@@ -433,6 +478,7 @@ class BatchEnv:
         src = np.broadcast_to(ys[:, :, None], nb.shape)
         flat = lambda a: a.reshape(B, G * w.max_degree)  # noqa: E731
         return self._layout(flat(nb), flat(np.where(valid, src, -1)), flat(np.where(valid, slot, -1)), flat(valid))
+
 
     # --- oracles --------------------------------------------------------------------------------------
     def teacher_actions(self, target: np.ndarray | None = None) -> np.ndarray:
@@ -495,3 +541,42 @@ class BatchEnv:
                     break
             acts[b] = choice if choice >= 0 else teacher_back[b]
         return acts
+
+
+class Finished:
+    """The episodes that ended in one step, as arrays: ``slots``, ``episodes`` (indices into
+    ``env.episodes``), ``metrics`` (name -> (F,) array), ``walks`` (F, T) global viewpoints with ``lengths``.
+    ``records()`` gives one dict per episode (instr_id, trajectory ids, metrics as floats; with
+    ``full_metrics`` also CLS and the analyses)."""
+
+    __slots__ = ("env", "slots", "episodes", "metrics", "walks", "lengths")
+
+    def __init__(self, env, slots, episodes, metrics, walks, lengths):
+        self.env, self.slots, self.episodes, self.metrics = env, slots, episodes, metrics
+        self.walks, self.lengths = walks, lengths
+
+    @classmethod
+    def empty(cls) -> "Finished":
+        z = np.zeros(0, dtype=np.int64)
+        return cls(None, z, z, {}, np.zeros((0, 0), dtype=np.int64), z)
+
+    def __len__(self) -> int:
+        return len(self.slots)
+
+    def records(self) -> list[dict]:
+        env, out = self.env, []
+        for i in range(len(self)):
+            walk = self.walks[i, : self.lengths[i]]
+            m = {k: float(v[i]) for k, v in self.metrics.items()}
+            m["backtracks"], m["steps"] = int(m["backtracks"]), int(m["steps"])
+            e = int(self.episodes[i])
+            if env.config.full_metrics:
+                w = env.world
+                scan = w.scan_of(int(walk[0]))
+                gold = w.local(env.ep_gold[e, : env.ep_len[e]]).tolist()
+                full = M.episode_record(scan.distances, w.local(walk).tolist(), gold)
+                full["backtracks"] = m["backtracks"]  # the env's own count (tree-space transfers)
+                m = {**full, "steps": m["steps"]}
+            out.append({"slot": int(self.slots[i]), "instr_id": env.episodes[e].instr_id,
+                        "trajectory": env.world.ids[walk].tolist(), "metrics": m})
+        return out
