@@ -32,6 +32,24 @@ def pose_at(x: float, y: float, z: float) -> list[float]:
     return [1, 0, 0, x, 0, 1, 0, y, 0, 0, 1, z, 0, 0, 0, 1]
 
 
+def write_world(root: Path, scan: str, positions: dict, edges, splits: dict) -> Path:
+    """A data directory with one scan: ``positions`` viewpoint -> (x, y, z) camera position, ``edges``
+    pairs of viewpoints, ``splits`` split name -> list of annotation records."""
+    names = list(positions)
+    edges = {tuple(e) for e in edges}
+    recs = []
+    for v in names:
+        unob = [((v, w) in edges or (w, v) in edges) for w in names]
+        recs.append({"image_id": v, "pose": pose_at(*positions[v]), "included": True, "visible": unob,
+                     "unobstructed": unob, "height": 1.5})
+    (root / "connectivity").mkdir(parents=True, exist_ok=True)
+    (root / "connectivity" / f"{scan}_connectivity.json").write_text(json.dumps(recs))
+    (root / "annotations").mkdir(exist_ok=True)
+    for name, data in splits.items():
+        (root / "annotations" / f"R2R_{name}.json").write_text(json.dumps(data))
+    return root
+
+
 def write_tiny_world(root: Path) -> Path:
     """Scan ``tiny``: a-b-c in a line along +y (2 m apart), d off b to the right (+x, 1 m up a step),
     e included but with no edge, f not included. One train path a-b-c, one val_seen path a-b-d."""

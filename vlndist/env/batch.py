@@ -42,7 +42,8 @@ class BatchEnv:
     "metrics"}``. A masked or out-of-range action raises (BatchEnv is strict)."""
 
     def __init__(self, data: DataDir, episodes: str | list[Episode], batch_size: int,
-                 config: EnvConfig | None = None, world: World | None = None, vocab=None):
+                 config: EnvConfig | None = None, world: World | None = None, vocab=None,
+                 autoreset: bool = True):
         self.config = config = config or EnvConfig()
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
@@ -55,6 +56,7 @@ class BatchEnv:
             raise ValueError(f"episodes without a gold path (test format) cannot be stepped: {no_gold[0]} ...")
         self.world = world or World.from_data(data, {e.scan for e in self.episodes})
         self.vocab = vocab
+        self.autoreset = autoreset
         self.B, self.C = batch_size, config.candidates
         self.tree_space = config.action_space == "tree"
         self.k = None if config.tree_k == "all" else int(config.tree_k)
@@ -312,11 +314,15 @@ class BatchEnv:
                 self._advance(bb, back)
 
     # --- stepping -------------------------------------------------------------------------------------
-    def step(self, actions) -> tuple[dict, np.ndarray, np.ndarray, "Finished"]:
+    def step(self, actions, noop: np.ndarray | None = None) -> tuple[dict, np.ndarray, np.ndarray, "Finished"]:
+        """One decision for every slot. ``noop`` (bool per slot) spends a decision without moving
+        (the Gymnasium env's refusal of a masked action); those slots' actions are not checked."""
         a = np.asarray(actions)
         if a.shape != (self.B,) or a.dtype.kind not in "iu":
             raise ValueError(f"actions must be {self.B} integers (one per env), got shape {a.shape} dtype {a.dtype}")
         obs = self.obs
+        if noop is not None:
+            a = np.where(noop, obs["stop_index"], a)
         if a.min() < 0 or a.max() >= self.C:
             i = int(np.flatnonzero((a < 0) | (a >= self.C))[0])
             raise ValueError(f"action {int(a[i])} of env {i} is outside 0..{self.C - 1}")
@@ -326,7 +332,10 @@ class BatchEnv:
             raise ValueError(f"action {int(a[i])} of env {i} is masked: valid actions are {n} "
                              f"(0..{n - 1}, STOP = {int(obs['stop_index'][i])})")
         stop = a == obs["stop_index"]
-        b = np.flatnonzero(~stop)
+        idle = stop if noop is None else stop | noop
+        if noop is not None:
+            stop = stop & ~noop
+        b = np.flatnonzero(~idle)
         if len(b):
             ab = a[b]
             x = obs["candidates"][b, ab]
@@ -342,12 +351,12 @@ class BatchEnv:
                 self.backtracks[b] += went_back & ~self.in_run[b]
                 self.in_run[b] = went_back
         self.steps += 1
-        reward, done = self._rewards(stop)
+        reward, done = self._rewards(stop, idle)
         finished = self._finish(np.flatnonzero(done)) if done.any() else Finished.empty()
         self.obs = self._observe()
         return self.obs, reward, done, finished
 
-    def _rewards(self, stop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _rewards(self, stop: np.ndarray, idle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ar, cfg = self._ar, self.config
         d = self.goal_dist.copy()
         done = stop | (self.steps >= cfg.max_steps)
@@ -366,7 +375,7 @@ class BatchEnv:
                 step_r = np.where(d < self.prev_dist, 1.0, -1.0) + (full - self.prev_full)
                 end_r = np.where(success, 2.0 + 2.0 * full, -2.0)
             self.prev_full = full
-        reward = np.where(stop, 0.0, step_r) + np.where(done, end_r, 0.0)
+        reward = np.where(idle, 0.0, step_r) + np.where(done, end_r, 0.0)
         self.prev_dist = d
         return reward, done
 
@@ -385,8 +394,15 @@ class BatchEnv:
         n = self.traj_len[b]
         walk = np.take_along_axis(self.t_vp[b], self.traj[b, : int(n.max())], axis=1)
         done = Finished(self, b.copy(), ep.copy(), metrics, walk, n.copy())
-        self._start(b)
+        if self.autoreset:
+            self._start(b)
         return done
+
+    def start_episodes(self, slots, episodes) -> dict:
+        """Start the given episodes (indices into ``self.episodes``) in the given slots now."""
+        self._start(np.asarray(slots, dtype=np.int64), np.asarray(episodes, dtype=np.int64))
+        self.obs = self._observe()
+        return self.obs
 
     # --- observations ---------------------------------------------------------------------------------
     def _observe(self) -> dict:

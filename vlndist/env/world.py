@@ -34,6 +34,7 @@ class World:
         self.nbr_heading = np.zeros((g, d))
         self.nbr_elevation = np.zeros((g, d))
         self.nbr_len = np.zeros((g, d))
+        self.nbr_view = np.zeros((g, d), dtype=np.int64)
         self.degree = np.zeros(g, dtype=np.int64)
         # the AVAST table's slot k holds the nearest_view slot of its neighbour (to reuse the other arrays)
         self.avast_slot = np.full((g, d), -1, dtype=np.int64)
@@ -48,6 +49,7 @@ class World:
                 self.nbr_heading[gi, :n] = s.nbr_heading[lo:hi]
                 self.nbr_elevation[gi, :n] = s.nbr_elevation[lo:hi]
                 self.nbr_len[gi, :n] = s.nbr_len[lo:hi]
+                self.nbr_view[gi, :n] = s.nbr_view[lo:hi]
                 order = np.empty(n, dtype=np.int64)
                 order[s.avast_rank[lo:hi]] = np.arange(n)
                 self.avast_slot[gi, :n] = order
