@@ -75,6 +75,15 @@ def write_tiny_world(root: Path) -> Path:
     return root
 
 
+@pytest.fixture(scope="session")
+def default_world(tmp_path_factory) -> tuple[Path, dict]:
+    """The default synthetic world (seed 0), generated once per test session, and its statistics."""
+    from vlndist.data.synth import generate_world
+
+    out = tmp_path_factory.mktemp("synth_default") / "world"
+    return out, generate_world(out, seed=0)
+
+
 @pytest.fixture
 def tiny(tmp_path) -> Path:
     return write_tiny_world(tmp_path / "tiny")

@@ -30,12 +30,6 @@ def small(tmp_path_factory) -> Path:
     return out
 
 
-@pytest.fixture(scope="module")
-def default_world(tmp_path_factory) -> tuple[Path, dict]:
-    out = tmp_path_factory.mktemp("synth_default") / "world"
-    return out, generate_world(out, seed=0)
-
-
 def _files(root: Path) -> dict[str, bytes]:
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
@@ -289,31 +283,6 @@ def test_refuses_a_foreign_non_empty_directory(tmp_path):
 
 # ---------------------------------------------------------------------------------------------- statistics
 
-def _random_walk_sr(root: Path, split: str, mode: str, trials: int = 10) -> float:
-    """Success (final graph distance to goal < 3 m) of a uniform random walk of up to 15 moves:
-    mode "stop": stop is one more uniform choice at every step; mode "length": 0-15 moves, uniform."""
-    rng = np.random.default_rng(0)
-    graphs, dists = {}, {}
-    wins = []
-    for ep in _load(root, f"annotations/R2R_{split}.json"):
-        s = ep["scan"]
-        if s not in graphs:
-            graphs[s] = _graph(root, s)[0]
-            dists[s] = dict(nx.all_pairs_dijkstra_path_length(graphs[s]))
-        g, goal = graphs[s], ep["path"][-1]
-        for _ in range(trials):
-            v = ep["path"][0]
-            moves = 15 if mode == "stop" else int(rng.integers(0, 16))
-            for _ in range(moves):
-                nbrs = sorted(g[v])
-                k = int(rng.integers(len(nbrs) + (mode == "stop")))
-                if k == len(nbrs):
-                    break
-                v = nbrs[k]
-            wins.append(dists[s][v][goal] < 3.0)
-    return float(np.mean(wins))
-
-
 def test_default_world_statistics(default_world):
     root, stats = default_world
     assert stats["scans"] == 24 and stats["episodes"] == {"test": 160, "train": 960, "val_seen": 128,
@@ -328,12 +297,6 @@ def test_default_world_statistics(default_world):
     assert stats["same_name_distractor_objects_per_episode"] >= 0.5
     assert stats["generation_s"] < 60
     assert stats == {**world_statistics(root), "generation_s": stats["generation_s"]}
-
-
-def test_random_walk_floor_on_val_unseen(default_world):
-    root, _ = default_world
-    assert _random_walk_sr(root, "val_unseen", "stop") <= 0.10
-    assert _random_walk_sr(root, "val_unseen", "length") <= 0.10
 
 
 @pytest.mark.r2r

@@ -45,9 +45,10 @@ _TURNS = {"left": -math.pi / 2, "right": math.pi / 2}
 _SLIGHT = {"slight", "slightly", "bear", "veer"}
 _AROUND = {"around", "u"}
 _STRAIGHT = {"straight", "forward", "ahead", "continue"}
-_STOP_WORDS = {"stop", "wait", "halt"}
+_STOP_WORDS = {"stop", "wait", "halt", "stand"}
 _FILLER = set("""a an the at by next to in of on near beside front your you and it its with this that there
-here just right left between inside outside facing face end is are be when once then get reach""".split())
+here just right left between inside outside facing face end is are be when once then get reach up
+near beside""".split())
 
 
 def parse_instruction(text: str) -> tuple[list[float], list[str]]:
@@ -72,7 +73,7 @@ class RuleFollower:
     """The ``rules`` agent (see module docstring); ``threshold`` is the box-area fraction of one view at
     which the landmark counts as reached."""
 
-    def __init__(self, features: FeatureStore, threshold: float = 0.08, max_steps: int = MAX_STEPS,
+    def __init__(self, features: FeatureStore, threshold: float = 0.2, max_steps: int = MAX_STEPS,
                  room_prefix: str = "token"):
         if features.backend != "objects":
             raise ValueError("the rule follower reads object features (FeatureStore back-end 'objects')")

@@ -220,11 +220,14 @@ class BatchEnv:
     def _dtw_step(self, prev: np.ndarray, cost: np.ndarray) -> np.ndarray:
         """The DTW row after appending one viewpoint (with costs ``cost``) to the prediction; rows hold
         D[i, 0..R] with D[0, 0] = 0 (Ilharco et al. 2019)."""
+        # new[j] = c[j] + min(best[j], new[j-1]) unrolls to S[j] + min_{i<=j}(best[i] - S[i-1]) with S the
+        # prefix sums of c: the sequential recurrence becomes a cumulative minimum (no loop over j).
         new = np.empty_like(prev)
         new[:, 0] = INF
+        s = np.cumsum(cost, axis=1)
         best = np.minimum(prev[:, 1:], prev[:, :-1])
-        for j in range(1, self.R + 1):
-            new[:, j] = cost[:, j - 1] + np.minimum(best[:, j - 1], new[:, j - 1])
+        best[:, 1:] -= s[:, :-1]
+        new[:, 1:] = s + np.minimum.accumulate(best, axis=1)
         return new
 
     def _ndtw(self, rows: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -188,7 +188,7 @@ def generate_world(out_dir, config: SynthConfig | None = None, seed: int = 0, ov
             ep_meta[str(path_id)] = {"split": split, **meta}
     for split, eps in splits.items():
         writer.write_annotations(out, split, eps)
-    writer.write_scans(out, scans)
+    writer.write_scans(out, sorted(scans))
     writer.write_world(out, {
         "generator": writer.GENERATOR, "version": VERSION, "seed": seed, "config": asdict(cfg),
         "scans": scans_meta, "episodes": ep_meta,

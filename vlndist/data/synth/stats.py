@@ -7,14 +7,13 @@ statistics need the generator's ``world.json`` and are reported only where it ex
 from __future__ import annotations
 
 import json
-import math
 import re
 from pathlib import Path
 
 import numpy as np
 
-_WORD = re.compile(r"\w+")
-
+from ..dataset import DataDir
+from ..tokenizer import SPECIALS, Vocabulary
 
 def _summary(values) -> dict:
     a = np.asarray(list(values), dtype=np.float64)
@@ -23,48 +22,31 @@ def _summary(values) -> dict:
     return {"mean": round(float(a.mean()), 3), "min": round(float(a.min()), 3), "max": round(float(a.max()), 3)}
 
 
-def _scan_names(root: Path) -> list[str]:
-    listed = root / "connectivity" / "scans.txt"
-    files = sorted(p.name[: -len("_connectivity.json")] for p in (root / "connectivity").glob("*_connectivity.json"))
-    if listed.exists():
-        names = [s.strip() for s in listed.read_text().splitlines() if s.strip()]
-        names = [s for s in names if s in set(files)]
-        if names:
-            return names
-    return files
-
-
 def world_statistics(data_dir) -> dict:
     """Scans, graph sizes, gold paths, instructions, vocabulary and objects of ``data_dir``; with a
-    ``world.json`` (synthetic worlds) also rooms, two-floor houses and per-episode distractors."""
-    root = Path(data_dir)
+    ``world.json`` (synthetic worlds) also rooms, two-floor houses and per-episode distractors. Read through
+    the data layer (:class:`DataDir`), so both kinds of directory go through one parser."""
+    data = DataDir(data_dir)
+    root = data.root
     out: dict = {}
-    names = _scan_names(root)
-    n_vps, n_edges = [], 0
-    for scan in names:
-        rows = json.loads((root / "connectivity" / f"{scan}_connectivity.json").read_text())
-        inc = np.array([bool(r["included"]) for r in rows])
-        adj = np.array([r["unobstructed"] for r in rows], dtype=bool) & inc[:, None] & inc[None, :]
-        adj = adj | adj.T
-        np.fill_diagonal(adj, False)
-        n_vps.append(int(inc.sum()))
-        n_edges += int(adj.sum()) // 2
-    out["scans"] = len(names)
+    scans = data.scans()
+    n_vps = [int(s.included.sum()) for s in scans.values()]
+    n_edges = sum(s.num_edges for s in scans.values()) // 2
+    out["scans"] = len(scans)
     out["viewpoints_per_scan"] = _summary(n_vps)
     out["mean_degree"] = round(2 * n_edges / max(1, sum(n_vps)), 3)
 
-    episodes: dict[str, list] = {}
-    for f in sorted((root / "annotations").glob("R2R_*.json")):
-        episodes[f.stem[len("R2R_"):]] = json.loads(f.read_text())
-    out["episodes"] = {s: len(e) for s, e in episodes.items()}
-    out["instructions"] = sum(len(ep["instructions"]) for e in episodes.values() for ep in e)
-    full = [ep for e in episodes.values() for ep in e if "distance" in ep]
-    out["path_viewpoints"] = _summary(len(ep["path"]) for ep in full)
-    out["path_m"] = _summary(ep["distance"] for ep in full)
-    words = [len(_WORD.findall(t)) for e in episodes.values() for ep in e for t in ep["instructions"]]
+    standard = [p.stem[len("R2R_"):] for p in sorted((root / "annotations").glob("R2R_*.json"))]
+    episodes = {split: data.episodes(split) for split in standard}
+    out["episodes"] = {s: len({e.path_id for e in eps}) for s, eps in episodes.items()}
+    out["instructions"] = sum(len(eps) for eps in episodes.values())
+    paths = {e.path_id: e for eps in episodes.values() for e in eps if e.distance is not None}
+    out["path_viewpoints"] = _summary(len(e.path) for e in paths.values())
+    out["path_m"] = _summary(e.distance for e in paths.values())
+    words = [len(re.findall(r"\w+", e.instruction)) for eps in episodes.values() for e in eps]
     out["instruction_words_mean"] = round(float(np.mean(words)), 3) if words else None
-    vocab_src = episodes.get("train", [ep for e in episodes.values() for ep in e])
-    out["vocab_size"] = len({w for ep in vocab_src for t in ep["instructions"] for w in _WORD.findall(t.lower())})
+    vocab_src = episodes.get("train") or [e for eps in episodes.values() for e in eps]
+    out["vocab_size"] = len(Vocabulary.build(e.instruction for e in vocab_src)) - len(SPECIALS)
 
     per_vp, obj_names = [], set()
     for f in sorted((root / "objects").glob("*.json")) if (root / "objects").is_dir() else []:
@@ -80,59 +62,6 @@ def world_statistics(data_dir) -> dict:
     if world.exists():
         out.update(_synthetic_statistics(json.loads(world.read_text())))
     return out
-
-
-def _load_graph(root: Path, scan: str):
-    import networkx as nx
-
-    rows = json.loads((root / "connectivity" / f"{scan}_connectivity.json").read_text())
-    pos = {r["image_id"]: np.array(r["pose"])[[3, 7, 11]] for r in rows}
-    g = nx.Graph()
-    g.add_nodes_from(r["image_id"] for r in rows if r["included"])
-    for r in rows:
-        for j, free in enumerate(r["unobstructed"]):
-            b = rows[j]["image_id"]
-            if free and r["included"] and rows[j]["included"]:
-                g.add_edge(r["image_id"], b, weight=float(np.linalg.norm(pos[r["image_id"]] - pos[b])))
-    return g
-
-
-def random_walk_success(data_dir, split: str, mode: str = "stop", trials: int = 20, seed: int = 0,
-                        max_moves: int = 15, radius: float = 3.0) -> float | None:
-    """Success rate of a uniform random walk of up to ``max_moves`` moves (final shortest-path distance
-    to the goal under ``radius`` metres): the floor any real agent must beat. ``mode="stop"`` makes stopping
-    one more uniform choice at every step; ``mode="length"`` walks a uniform 0..max_moves moves. Goals of a
-    test split come from ``world.json``; None when the split is absent or has no goals."""
-    import networkx as nx
-
-    root = Path(data_dir)
-    f = root / "annotations" / f"R2R_{split}.json"
-    if not f.exists():
-        return None
-    episodes = json.loads(f.read_text())
-    meta = json.loads((root / "world.json").read_text()).get("episodes", {}) if (root / "world.json").exists() else {}
-    rng = np.random.default_rng(seed)
-    graphs: dict = {}
-    wins = []
-    for ep in episodes:
-        goal = ep["path"][-1] if "distance" in ep else meta.get(str(ep["path_id"]), {}).get("goal")
-        if goal is None:
-            continue
-        if ep["scan"] not in graphs:
-            graphs[ep["scan"]] = _load_graph(root, ep["scan"])
-        g = graphs[ep["scan"]]
-        to_goal = nx.single_source_dijkstra_path_length(g, goal)
-        for _ in range(trials):
-            v = ep["path"][0]
-            moves = max_moves if mode == "stop" else int(rng.integers(0, max_moves + 1))
-            for _ in range(moves):
-                nbrs = sorted(g[v])
-                k = int(rng.integers(len(nbrs) + (mode == "stop"))) if nbrs else 0
-                if k == len(nbrs):
-                    break
-                v = nbrs[k]
-            wins.append(to_goal.get(v, math.inf) < radius)
-    return round(float(np.mean(wins)), 4) if wins else None
 
 
 def _synthetic_statistics(meta: dict) -> dict:
@@ -167,7 +96,7 @@ def _cell(v) -> str:
     if isinstance(v, dict):
         return ", ".join(f"{k} {n}" for k, n in v.items())
     if isinstance(v, float):
-        return f"{v:.2f}"
+        return f"{v:.3f}" if abs(v) < 1 else f"{v:.2f}"
     return "-" if v is None else str(v)
 
 

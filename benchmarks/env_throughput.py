@@ -1,0 +1,288 @@
+"""Env steps per second of BatchEnv (vectorised) beside a straightforward implementation of the same logic.
+
+    python benchmarks/env_throughput.py [--seconds 3] [--repeats 3] [--split val_seen] [--data DIR]
+
+Uniform random actions over each slot's valid actions (``int(u * num_candidates)``, from pre-drawn uniform
+numbers; turning them into actions happens outside the timed region: only the ``step`` calls are timed).
+One env step = one decision of one episode slot, so a ``step`` call at batch size B counts B steps.
+Measured for B = 1 and 64, the ``panoramic`` and ``tree`` (tree_k=5) action spaces and the ``distance``
+and ``tree_ndtw`` rewards, on one split of the real R2R sample, one thread (OMP/MKL/OpenBLAS threads and
+torch intra-op threads set to 1). The straightforward version is ``benchmarks/naive_env.py`` (networkx
+graph, precomputed distances, one Python object per episode with a TrajectoryTree, no vectorisation).
+
+Like-for-like checks, printed with the results:
+- lockstep: both envs fed the same uniform numbers for a few hundred steps (B = 64) must show the same
+  candidates, rewards, dones and end-of-episode metrics (they share candidate order and episode stream);
+- over the timed runs, the random policy's mean episode length and mean TL of the two must agree within
+  a few percent (they run different numbers of steps, so the episodes differ in number, not in kind).
+
+Each measurement (``--seconds``) is split into ``--repeats`` runs, alternating the two implementations;
+the table gives the median run (steps/s = B * step calls / seconds spent inside ``step``).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
+    os.environ[_var] = "1"  # before numpy is imported: the env is numpy, one core
+
+import argparse  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from naive_env import NaiveEnv, NaiveScan  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from vlndist.data import DataDir  # noqa: E402
+from vlndist.env.batch import BatchEnv  # noqa: E402
+from vlndist.env.config import EnvConfig  # noqa: E402
+from vlndist.env.world import World  # noqa: E402
+
+SPACES = ("panoramic", "tree")
+REWARDS = ("distance", "tree_ndtw")
+METRIC_KEYS = ("ne", "sr", "osr", "tl", "spl", "ndtw", "sdtw", "backtracks", "steps")
+
+
+def thread_line() -> str:
+    try:
+        import torch
+        torch.set_num_threads(1)
+        torch_part = f"torch {torch.__version__}: {torch.get_num_threads()} intra-op thread(s)"
+    except ImportError:
+        torch_part = "torch not installed"
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return (f"threads: {torch_part}; OMP/MKL/OPENBLAS_NUM_THREADS=1; numpy {np.__version__}; single process; "
+            f"{os.cpu_count()} logical cores on the machine, {usable} usable by this process")
+
+
+class Stats:
+    """Finished-episode totals of one implementation over its timed runs."""
+
+    def __init__(self):
+        self.episodes, self.length, self.tl = 0, 0.0, 0.0
+
+    def add(self, n: int, length: float, tl: float) -> None:
+        self.episodes += n
+        self.length += length
+        self.tl += tl
+
+    @property
+    def mean_length(self) -> float:
+        return self.length / max(1, self.episodes)
+
+    @property
+    def mean_tl(self) -> float:
+        return self.tl / max(1, self.episodes)
+
+
+class VecRunner:
+    def __init__(self, env: BatchEnv, uniforms: np.ndarray):
+        self.env, self.u = env, uniforms
+        self.obs = env.reset(seed=0)
+        self.pos = 0
+        self.stats = Stats()
+
+    def run(self, budget: float) -> tuple[int, float]:
+        """Step calls for ``budget`` seconds of time inside ``step``; returns (steps, seconds)."""
+        env, u, obs, pos, stats = self.env, self.u, self.obs, self.pos, self.stats
+        step, perf, L = env.step, time.perf_counter, len(self.u)
+        spent, calls = 0.0, 0
+        while spent < budget:
+            a = (u[pos] * obs["num_candidates"]).astype(np.int64)
+            pos = pos + 1 if pos + 1 < L else 0
+            t0 = perf()
+            obs, _, _, fin = step(a)
+            spent += perf() - t0
+            calls += 1
+            if len(fin):
+                m = fin.metrics
+                stats.add(len(fin), float(m["steps"].sum()), float(m["tl"].sum()))
+        self.obs, self.pos = obs, pos
+        return calls * env.B, spent
+
+
+class NaiveRunner:
+    def __init__(self, env: NaiveEnv, uniforms: np.ndarray):
+        self.env, self.u = env, uniforms.tolist()
+        self.obs = env.reset(seed=0)
+        self.pos = 0
+        self.stats = Stats()
+
+    def run(self, budget: float) -> tuple[int, float]:
+        env, u, obs, pos, stats = self.env, self.u, self.obs, self.pos, self.stats
+        step, perf, L = env.step, time.perf_counter, len(self.u)
+        spent, calls = 0.0, 0
+        while spent < budget:
+            a = [int(x * o["num_candidates"]) for x, o in zip(u[pos], obs)]
+            pos = pos + 1 if pos + 1 < L else 0
+            t0 = perf()
+            obs, _, _, fin = step(a)
+            spent += perf() - t0
+            calls += 1
+            for rec in fin:
+                m = rec["metrics"]
+                stats.add(1, m["steps"], m["tl"])
+        self.obs, self.pos = obs, pos
+        return calls * env.B, spent
+
+
+def lockstep(vec: BatchEnv, naive: NaiveEnv, steps: int, seed: int) -> dict:
+    """Feed both envs the same uniform numbers; every candidate list, reward, done and finished episode
+    must agree. Returns counts and the largest reward / metric differences."""
+    w = vec.world
+    B = vec.B
+    rng = np.random.default_rng(seed)
+    obs, nobs = vec.reset(seed=0), naive.reset(seed=0)
+    offsets = {s.name: int(w.offset[k]) for k, s in enumerate(w.scans)}
+    max_r, max_m, episodes = 0.0, 0.0, 0
+
+    def check_obs(obs, nobs, t):
+        for b in range(B):
+            n = int(obs["num_candidates"][b])
+            slot = naive.slots[b]
+            off = offsets[slot.scan.name]
+            got = [off + x for x in nobs[b]["candidates"]]
+            want = obs["candidates"][b, : n - 1].tolist()
+            if nobs[b]["num_candidates"] != n or got != want:
+                raise AssertionError(f"step {t}, slot {b}: candidates differ: {want} vs {got}")
+            if nobs[b]["candidate_from_node"] != obs["candidate_from_node"][b, : n - 1].tolist():
+                raise AssertionError(f"step {t}, slot {b}: via-nodes differ")
+
+    check_obs(obs, nobs, 0)
+    for t in range(1, steps + 1):
+        u = rng.random(B)
+        a = (u * obs["num_candidates"]).astype(np.int64)
+        na = [int(x * o["num_candidates"]) for x, o in zip(u.tolist(), nobs)]
+        if a.tolist() != na:
+            raise AssertionError(f"step {t}: actions differ")
+        obs, r, done, fin = vec.step(a)
+        nobs, nr, ndone, nfin = naive.step(na)
+        if done.tolist() != ndone:
+            raise AssertionError(f"step {t}: dones differ")
+        max_r = max(max_r, float(np.max(np.abs(r - np.array(nr)))))
+        recs = fin.records() if len(fin) else []
+        if [x["slot"] for x in recs] != [x["slot"] for x in nfin]:
+            raise AssertionError(f"step {t}: finished slots differ")
+        for x, y in zip(recs, nfin):
+            if x["instr_id"] != y["instr_id"]:
+                raise AssertionError(f"step {t}: finished episodes differ")
+            walk = [str(v) for v in w.ids[[offsets[y["scan"]] + v for v in y["trajectory"]]]]
+            if walk != x["trajectory"]:
+                raise AssertionError(f"step {t}: trajectories of {x['instr_id']} differ")
+            for k in METRIC_KEYS:
+                max_m = max(max_m, abs(float(x["metrics"][k]) - float(y["metrics"][k])))
+            episodes += 1
+        check_obs(obs, nobs, t)
+    return {"steps": steps * B, "episodes": episodes, "max_reward_diff": max_r, "max_metric_diff": max_m}
+
+
+def fmt_rate(x: float) -> str:
+    return f"{x:,.0f}"
+
+
+def main() -> None:
+    from vlndist.data.paths import r2r_dir
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seconds", type=float, default=3.0, help="seconds per measurement (split into --repeats runs)")
+    p.add_argument("--repeats", type=int, default=3, help="runs per measurement, alternating the implementations")
+    p.add_argument("--split", default="val_seen")
+    p.add_argument("--data", default=None, help="R2R-format data dir (default: VLNDIST_R2R_DIR or ../shared/data/r2r)")
+    p.add_argument("--batch-sizes", default="1,64")
+    p.add_argument("--lockstep-steps", type=int, default=300, help="lockstep check length at B = 64 (0: skip)")
+    p.add_argument("--cpu", type=int, default=None, help="pin the process to this CPU core")
+    args = p.parse_args()
+    if args.cpu is not None:
+        os.sched_setaffinity(0, {args.cpu})
+    data_path = args.data or r2r_dir()
+    if data_path is None:
+        sys.exit("no data directory: pass --data or set VLNDIST_R2R_DIR")
+    batch_sizes = [int(b) for b in args.batch_sizes.split(",")]
+    print(thread_line())
+
+    t0 = time.perf_counter()
+    data = DataDir(data_path)
+    episodes = data.episodes(args.split)
+    names = sorted({e.scan for e in episodes})
+    world = World.from_data(data, names)
+    scans = {n: NaiveScan(data.scan(n)) for n in names}
+    print(f"data: {data.root}, split {args.split}: {len(episodes)} episodes on {len(names)} scans, "
+          f"{world.num_viewpoints} viewpoints, max degree {world.max_degree} "
+          f"(set-up {time.perf_counter() - t0:.1f} s, untimed)")
+
+    def config(space, reward):
+        return EnvConfig(action_space=space, reward=reward, tree_k=5, max_steps=15)
+
+    # lockstep agreement (untimed)
+    if args.lockstep_steps:
+        print(f"\nlockstep check (same uniforms, B=64, {args.lockstep_steps} step calls each):")
+        for space in SPACES:
+            for reward in REWARDS:
+                cfg = config(space, reward)
+                res = lockstep(BatchEnv(data, args.split, 64, cfg, world=world),
+                               NaiveEnv(data, args.split, 64, cfg, scans=scans), args.lockstep_steps, seed=1)
+                print(f"- {space}/{reward}: {res['steps']} steps, {res['episodes']} episodes identical "
+                      f"(candidates, via-nodes, dones, episode order); max |reward diff| {res['max_reward_diff']:.1e}, "
+                      f"max |metric diff| {res['max_metric_diff']:.1e}")
+
+    rows, checks = [], []
+    per_run = args.seconds / args.repeats
+    for space in SPACES:
+        for reward in REWARDS:
+            cfg = config(space, reward)
+            for B in batch_sizes:
+                rng = np.random.default_rng(0)
+                uniforms = rng.random((max(4096, (1 << 18) // B), B))
+                vec = VecRunner(BatchEnv(data, args.split, B, cfg, world=world), uniforms)
+                naive = NaiveRunner(NaiveEnv(data, args.split, B, cfg, scans=scans), uniforms)
+                vec.run(0.05)  # warm-up
+                naive.run(0.05)
+                vec.stats, naive.stats = Stats(), Stats()
+                vr, nr = [], []
+                for _ in range(args.repeats):
+                    n, s = vec.run(per_run)
+                    vr.append(n / s)
+                    n, s = naive.run(per_run)
+                    nr.append(n / s)
+                v, nv = statistics.median(vr), statistics.median(nr)
+                spread = max((max(x) - min(x)) / statistics.median(x) for x in (vr, nr))
+                rows.append((space, reward, B, v, nv, spread))
+                checks.append((space, reward, B, vec.stats, naive.stats))
+                print(f"  measured {space}/{reward} B={B}: {fmt_rate(v)} vs {fmt_rate(nv)} steps/s", flush=True)
+
+    print(f"\n## Env steps/s ({args.split}, uniform random actions, median of {args.repeats} runs of "
+          f"{per_run:.1f} s each)\n")
+    print("| space | reward | B | vectorised steps/s | straightforward steps/s | ratio |")
+    print("|---|---|---|---|---|---|")
+    for space, reward, B, v, nv, _ in rows:
+        print(f"| {space} | {reward} | {B} | {fmt_rate(v)} | {fmt_rate(nv)} | {v / nv:.2f}x |")
+    print(f"\nlargest spread (max - min) / median over the repeats of one measurement: "
+          f"{100 * max(r[5] for r in rows):.0f}%")
+
+    print("\n## Like-for-like: random-policy episodes finished during the timed runs\n")
+    print("| space | reward | B | episodes (vec / naive) | mean length (vec / naive) | mean TL m (vec / naive) | agree |")
+    print("|---|---|---|---|---|---|---|")
+    all_ok = True
+    for space, reward, B, vs, ns in checks:
+        dl = abs(vs.mean_length - ns.mean_length) / max(ns.mean_length, 1e-9)
+        dt = abs(vs.mean_tl - ns.mean_tl) / max(ns.mean_tl, 1e-9)
+        ok = dl < 0.05 and dt < 0.05 and vs.episodes >= 30 and ns.episodes >= 30
+        all_ok &= ok
+        print(f"| {space} | {reward} | {B} | {vs.episodes:,} / {ns.episodes:,} | {vs.mean_length:.2f} / "
+              f"{ns.mean_length:.2f} ({100 * dl:.1f}%) | {vs.mean_tl:.2f} / {ns.mean_tl:.2f} ({100 * dt:.1f}%) | "
+              f"{'yes' if ok else 'NO'} |")
+    print(f"\nlike-for-like (mean length and TL within 5%, >= 30 episodes each): {'ok' if all_ok else 'FAILED'}")
+
+    target = {(r[0], r[1], r[2]): r for r in rows}
+    pan, tree = target.get(("panoramic", "distance", 64)), target.get(("tree", "distance", 64))
+    if pan and tree:
+        print("\nissue targets (B=64, distance reward, one core):")
+        print(f"- panoramic >= 300,000 steps/s: {fmt_rate(pan[3])} -> {'met' if pan[3] >= 3e5 else 'NOT met'}")
+        print(f"- panoramic >= 3x straightforward: {pan[3] / pan[4]:.2f}x -> {'met' if pan[3] >= 3 * pan[4] else 'NOT met'}")
+        print(f"- tree >= 50,000 steps/s: {fmt_rate(tree[3])} -> {'met' if tree[3] >= 5e4 else 'NOT met'}")
+
+
+if __name__ == "__main__":
+    main()
