@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 
+import numpy as np
 import pytest
 
 from vlndist.cli import main
@@ -80,3 +81,81 @@ def test_malformed_copies_fail_with_named_errors(r2r, tmp_path, capsys):
     assert main(["data", "check", "--data", str(unknown)]) == 1
     out = capsys.readouterr().out
     assert f"[path_id {first['path_id']}]: unknown viewpoint '{'0' * 32}'" in out
+
+
+def _run_teacher(env, n, **kw):
+    """Teacher episodes until n distinct instructions have finished (first result of each kept)."""
+    out: dict = {}
+    env.reset(seed=0)
+    for _ in range(100 * n):
+        _, _, _, fin = env.step(env.teacher_actions(**kw))
+        for r in fin.records():
+            out.setdefault(r["instr_id"], r["metrics"])
+        if len(out) >= n:
+            break
+    return out
+
+
+@pytest.mark.parametrize("space", ["panoramic", "tree"])
+def test_teacher_succeeds_on_every_val_seen_instruction(r2r, space):
+    from vlndist.env.batch import BatchEnv
+    from vlndist.env.config import EnvConfig
+
+    data = DataDir(r2r)
+    env = BatchEnv(data, "val_seen", 64, EnvConfig(action_space=space))
+    by_id = _run_teacher(env, 1021)
+    assert len(by_id) == 1021  # every instruction
+    assert all(m["sr"] == 1.0 for m in by_id.values())
+    assert min(m["spl"] for m in by_id.values()) == pytest.approx(1.0)
+
+
+def test_gold_paths_in_avast_order_give_the_expert_actions(r2r):
+    """In the panoramic space with candidate_order="avast", following the gold path takes exactly the
+    action indices of the AVAST repository's expert file (STOP = 0)."""
+    from vlndist.env.batch import BatchEnv
+    from vlndist.env.config import EnvConfig
+
+    data = DataDir(r2r)
+    expert = {}
+    for line in (r2r / "avast" / "expert_train_val_seen.tsv").read_text().splitlines():
+        pid, acts = line.split("\t")
+        expert[int(pid)] = [int(a) for a in acts.split()]
+    episodes = [e for e in data.episodes("val_seen") if e.instr_id.endswith("_0")]
+    env = BatchEnv(data, episodes, len(episodes), EnvConfig(action_space="panoramic", candidate_order="avast",
+                                                            max_steps=10))
+    env.reset()
+    taken = [[] for _ in episodes]
+    live = np.ones(len(episodes), dtype=bool)
+    while live.any():
+        a = env.teacher_actions(follow_gold=True)
+        for b in np.flatnonzero(live):
+            taken[b].append(int(a[b]))
+        _, _, done, _ = env.step(a)
+        live &= ~done
+    assert all(taken[b] == expert[e.path_id] for b, e in enumerate(episodes))
+
+
+def test_random_tree_policy_keeps_every_invariant(r2r):
+    """10,000 random episodes in the tree space: the tree is a tree, the trajectory follows edges and
+    TL is the walked length."""
+    from vlndist.env.batch import BatchEnv
+    from vlndist.env.config import EnvConfig
+
+    data = DataDir(r2r)
+    env = BatchEnv(data, "val_seen", 64, EnvConfig(action_space="tree", tree_k=5, shuffle=True))
+    obs = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    w = env.world
+    episodes = 0
+    while episodes < 10_000:
+        size, parent, depth = obs["tree_size"], obs["tree_parent"], obs["tree_depth"]
+        for b in range(64):
+            n = size[b]
+            assert parent[b, 0] == -1 and (parent[b, 1:n] >= 0).all() and (parent[b, 1:n] < np.arange(1, n)).all()
+            assert (depth[b, 1:n] == depth[b, parent[b, 1:n]] + 1).all()
+        obs, _, _, fin = env.step((rng.random(64) * obs["num_candidates"]).astype(np.int64))
+        for i in range(len(fin)):
+            walk = fin.walks[i, : fin.lengths[i]]
+            hops = [w.edge_length(int(a), int(b)) for a, b in zip(walk[:-1], walk[1:])]  # raises off an edge
+            assert fin.metrics["tl"][i] == pytest.approx(sum(hops))
+        episodes += len(fin)

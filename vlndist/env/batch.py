@@ -500,18 +500,25 @@ class BatchEnv:
 
 
     # --- oracles --------------------------------------------------------------------------------------
-    def teacher_actions(self, target: np.ndarray | None = None) -> np.ndarray:
+    def teacher_actions(self, target: np.ndarray | None = None, follow_gold: bool = False) -> np.ndarray:
         """The teacher's action per slot. Panoramic: the next move on a shortest path to the goal.
         Tree: the candidate minimising the remaining walk (tree walk to y, edge y-x, shortest distance
-        from x to the goal). STOP at the goal (or at ``target`` when given)."""
+        from x to the goal). STOP at the goal (or at ``target`` when given). With ``follow_gold``, a slot on
+        the gold path heads for the gold viewpoint after its position instead (off the path: the goal)."""
         obs, w = self.obs, self.world
         goal = self.ep_goal[self.ep] if target is None else target
+        aim = goal
+        if follow_gold:
+            gold = self.ep_gold[self.ep]
+            on = (gold == self.cur[:, None]) & (self._jr[None, :] < self.glen[:, None] - 1)
+            j = self.R - 1 - np.argmax(on[:, ::-1], axis=1)  # the latest gold position held
+            aim = np.where(on.any(axis=1), gold[self._ar, np.minimum(j + 1, self.R - 1)], goal)
         cand, src = obs["candidates"], obs["candidate_from_node"]
         valid = cand >= 0
         ar, ssafe = self._ar[:, None], np.maximum(src, 0)
         up = self.t_cum[self._ar, self.ptr][:, None] - self.t_cum[ar, ssafe]  # tree walk to y (0 at the pointer)
         edge = w.nbr_len[self.t_vp[ar, ssafe], np.maximum(self._cand_slot, 0)]
-        cost = np.where(valid, up + edge + w.dist(np.maximum(cand, 0), goal[:, None]), INF)
+        cost = np.where(valid, up + edge + w.dist(np.maximum(cand, 0), aim[:, None]), INF)
         act = np.argmin(cost, axis=1)
         stuck = ~np.isfinite(cost[self._ar, act])  # nothing leads toward the goal: stop here
         return np.where((self.cur == goal) | stuck, obs["stop_index"], act)
