@@ -96,6 +96,16 @@ class BatchEnv:
                 off += len(blocks[-1])
             self.ep_table[i] = paths[key]
         self.gold_table = np.concatenate(blocks)
+        # the DTW row of the start alone is the prefix sums of its costs: precomputed per episode, with
+        # the rest of a slot's start state, so refilling a slot is a few whole-row copies
+        start_cost = self.gold_table[(self.ep_table + self.ep_start * R)[:, None] + np.arange(R)]
+        self.ep_root_row = np.concatenate([np.full((len(eps), 1), INF), np.cumsum(start_cost, axis=1)], axis=1)
+        root_ndtw = np.exp(-self.ep_root_row[np.arange(len(eps)), self.ep_len] / (self.ep_len * M.SUCCESS_DISTANCE))
+        # float state columns: heading, tl, goal_dist, min_goal, prev_dist, prev_full, prev_tree
+        self.ep_float0 = np.stack([self.ep_heading, np.zeros(len(eps)), self.ep_shortest, self.ep_shortest,
+                                   self.ep_shortest, root_ndtw, root_ndtw], axis=1)
+        # int state columns: episode, gold table offset, gold length, current viewpoint
+        self.ep_int0 = np.stack([np.arange(len(eps)), self.ep_table, self.ep_len, self.ep_start], axis=1)
         if self.vocab is not None:
             self.ep_tokens = self.vocab.encode_batch([e.instruction for e in eps])[0]
         # panoramic candidate tables per viewpoint, already in the action layout (STOP last or first)
@@ -117,34 +127,29 @@ class BatchEnv:
         self.pan_mask = np.arange(C)[None, :] <= self.pan_nvalid[:, None]
 
     def _alloc(self) -> None:
+        """Slot state in a few arrays with named column views, so starting an episode in many slots at
+        once is a handful of whole-row copies (numpy call overhead dominates at these sizes)."""
         B, N, T, R = self.B, self.N, self.T, self.R
-        self.ep = np.zeros(B, dtype=np.int64)
-        self.table = np.zeros(B, dtype=np.int64)  # offset of the slot's gold distance table
-        self.glen = np.ones(B, dtype=np.int64)
-        self.cur = np.zeros(B, dtype=np.int64)
-        self.heading = np.zeros(B)
-        self.steps = np.zeros(B, dtype=np.int64)
-        self.time = np.zeros(B, dtype=np.int64)
-        self.t_parent = np.full((B, N), -1, dtype=np.int64)
-        self.t_vp = np.full((B, N), -1, dtype=np.int64)
-        self.t_depth = np.zeros((B, N), dtype=np.int64)
-        self.t_recency = np.full((B, N), -1, dtype=np.int64)
+        self.s_ep = np.zeros((B, 4), dtype=np.int64)
+        self.ep, self.table, self.glen, self.cur = (self.s_ep[:, i] for i in range(4))
+        self.s_f = np.zeros((B, 7))
+        (self.heading, self.tl, self.goal_dist, self.min_goal,
+         self.prev_dist, self.prev_full, self.prev_tree) = (self.s_f[:, i] for i in range(7))
+        self.s_int = np.zeros((B, 6), dtype=np.int64)
+        self.steps, self.time, self.t_size, self.ptr, self.traj_len, self.backtracks = (self.s_int[:, i] for i in range(6))
+        self._int0 = np.array([0, 0, 1, 0, 1, 0], dtype=np.int64)
+        # tree planes: parent, viewpoint, recency, depth
+        self.t_int = np.zeros((B, 4, N), dtype=np.int64)
+        self.t_parent, self.t_vp, self.t_recency, self.t_depth = (self.t_int[:, i] for i in range(4))
+        self._tree0 = np.zeros((4, N), dtype=np.int64)
+        self._tree0[:3] = -1
+        self._tree0[2, 0] = 0  # the root is stood on at time 0
         self.t_anc = np.zeros((B, N, N), dtype=bool)  # t_anc[b, n, m]: m is a proper ancestor of n
         self.t_cum = np.zeros((B, N))  # length of the tree path from the root to each node
-        self.t_size = np.zeros(B, dtype=np.int64)
-        self.ptr = np.zeros(B, dtype=np.int64)
-        self.traj = np.zeros((B, T), dtype=np.int64)  # node walked at each time step
-        self.traj_len = np.zeros(B, dtype=np.int64)
-        self.tl = np.zeros(B)
-        self.goal_dist = np.zeros(B)
-        self.min_goal = np.zeros(B)
-        self.backtracks = np.zeros(B, dtype=np.int64)
+        self.traj = np.zeros((B, T), dtype=np.int64)  # node walked at each time step (traj[:, 0] = root)
         self.in_run = np.zeros(B, dtype=bool)
         self.full_row = np.zeros((B, R + 1))
         self.node_row = np.zeros((B, N, R + 1)) if self.config.reward == "tree_ndtw" else None
-        self.prev_dist = np.zeros(B)
-        self.prev_full = np.zeros(B)
-        self.prev_tree = np.zeros(B)
         self._ar = np.arange(B)
         self._jr = np.arange(R)
         self._cand_slot = np.full((B, self.C), -1, dtype=np.int64)
@@ -177,39 +182,22 @@ class BatchEnv:
 
     def _start(self, b: np.ndarray, episodes: np.ndarray | None = None) -> None:
         ep = self._next_episodes(len(b)) if episodes is None else episodes
-        self.ep[b] = ep
-        self.table[b] = self.ep_table[ep]
-        self.glen[b] = self.ep_len[ep]
-        start = self.ep_start[ep]
-        self.cur[b], self.heading[b] = start, self.ep_heading[ep]
-        self.steps[b] = 0
-        self.time[b] = 0
-        self.t_parent[b] = -1
-        self.t_vp[b] = -1
-        self.t_vp[b, 0] = start
-        self.t_recency[b] = -1
-        self.t_recency[b, 0] = 0
+        self.s_ep[b] = self.ep_int0[ep]
+        self.s_f[b] = self.ep_float0[ep]
+        self.s_int[b] = self._int0
+        self.t_int[b] = self._tree0
+        self.t_vp[b, 0] = self.ep_start[ep]
         self.t_anc[b] = False
-        self.t_size[b] = 1
-        self.ptr[b] = 0
-        self.traj[b, 0] = 0
-        self.traj_len[b] = 1
-        self.tl[b] = 0.0
-        self.backtracks[b] = 0
+        self.t_cum[b] = 0.0
         self.in_run[b] = False
-        row0 = np.full((len(b), self.R + 1), INF)
-        row0[:, 0] = 0.0
-        cost = self._gold_cost(b, start)
-        root = self._dtw_step(row0, cost)
-        self.full_row[b] = root
+        self.full_row[b] = self.ep_root_row[ep]
         if self.node_row is not None:
-            self.node_row[b, 0] = root
-        self.goal_dist[b] = self.min_goal[b] = cost[np.arange(len(b)), self.glen[b] - 1]
+            self.node_row[b, 0] = self.ep_root_row[ep]
         if self.config.forced_errors:
             self._force_errors(b)
-        self.prev_dist[b] = self.goal_dist[b]
-        self.prev_full[b] = self._ndtw(self.full_row[b], b)
-        self.prev_tree[b] = self._tree_ndtw(b)
+            self.prev_dist[b] = self.goal_dist[b]
+            self.prev_full[b] = self._ndtw(self.full_row[b], b)
+            self.prev_tree[b] = self._tree_ndtw(b)
 
     # --- the move primitive ---------------------------------------------------------------------------
     def _gold_cost(self, b: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -373,13 +361,13 @@ class BatchEnv:
             elif cfg.reward == "tree_ndtw":
                 tree = self._tree_ndtw(ar)
                 step_r, end_r = tree - self.prev_tree, success + tree
-                self.prev_tree = tree
+                self.prev_tree[:] = tree
             else:  # combined
                 step_r = np.where(d < self.prev_dist, 1.0, -1.0) + (full - self.prev_full)
                 end_r = np.where(success, 2.0 + 2.0 * full, -2.0)
-            self.prev_full = full
+            self.prev_full[:] = full
         reward = np.where(idle, 0.0, step_r) + np.where(done, end_r, 0.0)
-        self.prev_dist = d
+        self.prev_dist[:] = d
         return reward, done
 
     def _finish(self, b: np.ndarray) -> "Finished":
@@ -395,8 +383,7 @@ class BatchEnv:
                    "spl": spl, "ndtw": ndtw, "sdtw": ndtw * sr, "backtracks": self.backtracks[b].copy(),
                    "steps": self.steps[b].copy()}
         n = self.traj_len[b]
-        walk = np.take_along_axis(self.t_vp[b], self.traj[b, : int(n.max())], axis=1)
-        done = Finished(self, b.copy(), ep.copy(), metrics, walk, n.copy())
+        done = Finished(self, b.copy(), ep.copy(), metrics, self.traj[b, : int(n.max())], self.t_vp[b], n.copy())
         if self.autoreset:
             self._start(b)
         return done
@@ -426,7 +413,10 @@ class BatchEnv:
             src = np.where(ok, self.ptr[:, None], -1)
             heading, elevation = self.pan_heading[cur], self.pan_elevation[cur]
         self._cand_slot = slot
-        rel = np.where(ok, (heading - self.heading[:, None] + math.pi) % (2 * math.pi) - math.pi, 0.0)
+        rel = heading - self.heading[:, None]  # both in [0, 2pi): wrap the difference to [-pi, pi)
+        rel[rel >= math.pi] -= 2 * math.pi
+        rel[rel < -math.pi] += 2 * math.pi
+        rel[~ok] = 0.0
         stop_index = np.zeros(self.B, dtype=np.int64) if self.config.candidate_order == "avast" else n_valid
         obs = {
             "episode": self.ep.copy(),
@@ -575,24 +565,29 @@ class Finished:
     ``records()`` gives one dict per episode (instr_id, trajectory ids, metrics as floats; with
     ``full_metrics`` also CLS and the analyses)."""
 
-    __slots__ = ("env", "slots", "episodes", "metrics", "walks", "lengths")
+    __slots__ = ("env", "slots", "episodes", "metrics", "_nodes", "_node_vp", "lengths")
 
-    def __init__(self, env, slots, episodes, metrics, walks, lengths):
+    def __init__(self, env, slots, episodes, metrics, nodes, node_vp, lengths):
         self.env, self.slots, self.episodes, self.metrics = env, slots, episodes, metrics
-        self.walks, self.lengths = walks, lengths
+        self._nodes, self._node_vp, self.lengths = nodes, node_vp, lengths
+
+    @property
+    def walks(self) -> np.ndarray:
+        """(F, T) global viewpoints walked (entries past ``lengths`` are padding)."""
+        return np.take_along_axis(self._node_vp, self._nodes, axis=1)
 
     @classmethod
     def empty(cls) -> "Finished":
         z = np.zeros(0, dtype=np.int64)
-        return cls(None, z, z, {}, np.zeros((0, 0), dtype=np.int64), z)
+        return cls(None, z, z, {}, np.zeros((0, 0), dtype=np.int64), np.zeros((0, 1), dtype=np.int64), z)
 
     def __len__(self) -> int:
         return len(self.slots)
 
     def records(self) -> list[dict]:
-        env, out = self.env, []
+        env, out, walks = self.env, [], self.walks
         for i in range(len(self)):
-            walk = self.walks[i, : self.lengths[i]]
+            walk = walks[i, : self.lengths[i]]
             m = {k: float(v[i]) for k, v in self.metrics.items()}
             m["backtracks"], m["steps"] = int(m["backtracks"]), int(m["steps"])
             e = int(self.episodes[i])
