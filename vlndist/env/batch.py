@@ -227,82 +227,84 @@ class BatchEnv:
             return np.zeros(len(b))
         return self._ndtw(self.node_row[b, self.ptr[b]], b)
 
-    def _advance(self, b: np.ndarray, x: np.ndarray, slot: np.ndarray | None = None) -> np.ndarray:
-        """Move slots b from their current viewpoint along an edge to x (``slot``: x's position in the
-        current viewpoint's neighbour row, when known); returns True where the move went to the
-        pointer's parent (a backtracking step)."""
-        w = self.world
-        p = self.ptr[b]
-        cur = self.cur[b]
+    def _advance(self, mv: np.ndarray, x: np.ndarray, slot: np.ndarray | None = None) -> np.ndarray:
+        """Move the slots where ``mv`` is True from their viewpoint along an edge to ``x`` (``slot``: x's
+        position in the current viewpoint's neighbour row, when known). Works on the whole batch with
+        masks rather than on gathered subsets: at these sizes numpy's per-call cost dominates, and a
+        masked whole-batch update costs one call where a subset costs a gather and a scatter. Returns True
+        where the move went to the pointer's parent (a backtracking step)."""
+        w, ar = self.world, self._ar
+        cur, p = self.cur, self.ptr
+        x = np.where(mv, x, cur)
         if slot is None:
             slot = np.argmax(w.nbr[cur] == x[:, None], axis=1)
-        length = w.nbr_len[cur, slot]
-        self.heading[b] = w.nbr_heading[cur, slot]
-        tp, tv = self.t_parent[b], self.t_vp[b]
-        m = np.arange(len(b))
-        par = tp[m, p]
-        is_parent = (par >= 0) & (tv[m, np.maximum(par, 0)] == x)
-        kids = (tp == p[:, None]) & (tv == x[:, None])
+        slot = np.maximum(slot, 0)
+        length = np.where(mv, w.nbr_len[cur, slot], 0.0)
+        self.heading[:] = np.where(mv, w.nbr_heading[cur, slot], self.heading)
+        par = self.t_parent[ar, p]
+        is_parent = mv & (par >= 0) & (self.t_vp[ar, np.maximum(par, 0)] == x)
+        kids = (self.t_parent == p[:, None]) & (self.t_vp == x[:, None])
         child = np.argmax(kids, axis=1)
-        is_child = kids[m, child] & ~is_parent
-        new = ~(is_parent | is_child)
-        nxt = np.where(is_parent, par, child)
-        cost = self._gold_cost(b, x)
+        is_child = mv & kids[ar, child] & ~is_parent
+        new = mv & ~(is_parent | is_child)
+        nxt = np.where(is_parent, par, np.where(is_child, child, np.where(new, self.t_size, p)))
+        cost = self._gold_cost(ar, x)
         if new.any():
-            bn, pn, n = b[new], p[new], self.t_size[b[new]]
+            bn = np.flatnonzero(new)
+            pn, n = p[bn], self.t_size[bn]
             self.t_parent[bn, n] = pn
-            self.t_vp[bn, n] = x[new]
+            self.t_vp[bn, n] = x[bn]
             self.t_depth[bn, n] = self.t_depth[bn, pn] + 1
             self.t_anc[bn, n] = self.t_anc[bn, pn]
             self.t_anc[bn, n, pn] = True
-            self.t_cum[bn, n] = self.t_cum[bn, pn] + length[new]
+            self.t_cum[bn, n] = self.t_cum[bn, pn] + length[bn]
             if self.node_row is not None:
-                self.node_row[bn, n] = self._dtw_step(self.node_row[bn, pn], cost[new])
+                self.node_row[bn, n] = self._dtw_step(self.node_row[bn, pn], cost[bn])
             self.t_size[bn] = n + 1
-            nxt[new] = n
-        t = self.time[b] + 1
-        self.time[b] = t
-        self.t_recency[b, nxt] = t
-        self.traj[b, self.traj_len[b]] = nxt
-        self.traj_len[b] += 1
-        self.tl[b] += length
-        self.full_row[b] = self._dtw_step(self.full_row[b], cost)
-        d = cost[m, self.glen[b] - 1]
-        self.goal_dist[b] = d
-        self.min_goal[b] = np.minimum(self.min_goal[b], d)
-        self.cur[b] = x
-        self.ptr[b] = nxt
+        self.time += mv
+        self.t_recency[ar, nxt] = self.time  # a slot that stays re-stamps its pointer with the same time
+        self.traj[ar, self.traj_len] = nxt  # past the end (not counted) where the slot stays
+        self.traj_len += mv
+        self.tl += length
+        self.full_row[:] = np.where(mv[:, None], self._dtw_step(self.full_row, cost), self.full_row)
+        d = cost[ar, self.glen - 1]  # the same distance where the slot stays (x = cur)
+        self.goal_dist[:] = d
+        np.minimum(self.min_goal, d, out=self.min_goal)
+        self.cur[:] = x
+        self.ptr[:] = nxt
         return is_parent
 
-    def _walk_up_to(self, b: np.ndarray, target: np.ndarray) -> None:
-        """Transfer slots b up the tree to the ancestor nodes ``target`` (every step walked)."""
-        while len(b):
-            up = self.t_parent[b, self.ptr[b]]
-            self._advance(b, self.t_vp[b, up])
-            left = self.ptr[b] != target
-            b, target = b[left], target[left]
+    def _walk_up_to(self, mv: np.ndarray, target: np.ndarray) -> None:
+        """Transfer the slots ``mv`` up the tree to their ancestor nodes ``target`` (every step walked)."""
+        mv = mv & (self.ptr != target)
+        while mv.any():
+            up = np.maximum(self.t_parent[self._ar, self.ptr], 0)
+            self._advance(mv, self.t_vp[self._ar, up])
+            mv &= self.ptr != target
 
     def _force_errors(self, b: np.ndarray) -> None:
         """Tree paper Figs. 1c / 5: k steps off the gold path, each to a neighbour farther from the goal
         (a random one, seeded; the farthest neighbour when none is farther), then with ``forced_return``
         the k reverse steps. They enter the trajectory, the tree and TL, and use no decisions."""
-        w = self.world
-        goal = self.ep_goal[self.ep[b]]
+        w, B = self.world, self.B
+        goal = self.ep_goal[self.ep]
         walked = []
         for _ in range(self.config.forced_errors):
-            cur = self.cur[b]
+            cur = self.cur.copy()
             nb = w.nbr[cur]
             dn = np.where(nb >= 0, w.dist(np.maximum(nb, 0), goal[:, None]), -INF)
             farther = (nb >= 0) & (dn > w.dist(cur, goal)[:, None])
             noise = self._rng.random(nb.shape)
             score = np.where(farther, noise + 1.0, np.where(nb >= 0, dn / (1.0 + dn.max(axis=1, keepdims=True)), -INF))
             pick = np.argmax(score, axis=1)
-            movable = nb[np.arange(len(b)), pick] >= 0
-            walked.append((b[movable], cur[movable]))
-            self._advance(b[movable], nb[np.arange(len(b)), pick][movable], pick[movable])
+            mv = np.zeros(B, dtype=bool)
+            mv[b] = True
+            mv &= nb[self._ar, pick] >= 0
+            walked.append((mv, cur))
+            self._advance(mv, nb[self._ar, pick], pick)
         if self.config.forced_return:
-            for bb, back in reversed(walked):
-                self._advance(bb, back)
+            for mv, back in reversed(walked):
+                self._advance(mv, back)
 
     # --- stepping -------------------------------------------------------------------------------------
     def step(self, actions, noop: np.ndarray | None = None) -> tuple[dict, np.ndarray, np.ndarray, "Finished"]:
@@ -326,21 +328,20 @@ class BatchEnv:
         idle = stop if noop is None else stop | noop
         if noop is not None:
             stop = stop & ~noop
-        b = np.flatnonzero(~idle)
-        if len(b):
-            ab = a[b]
-            x = obs["candidates"][b, ab]
-            slot = self._cand_slot[b, ab]
-            if self.tree_space:
-                y = obs["candidate_from_node"][b, ab]
-                transfer = y != self.ptr[b]
-                if transfer.any():
-                    self.backtracks[b[transfer]] += 1
-                    self._walk_up_to(b[transfer], y[transfer])
-            went_back = self._advance(b, x, slot)
-            if not self.tree_space:
-                self.backtracks[b] += went_back & ~self.in_run[b]
-                self.in_run[b] = went_back
+        mv = ~idle
+        ar = self._ar
+        x = obs["candidates"][ar, a]
+        slot = self._cand_slot[ar, a]
+        if self.tree_space:
+            y = obs["candidate_from_node"][ar, a]
+            transfer = mv & (y != self.ptr)
+            if transfer.any():
+                self.backtracks += transfer
+                self._walk_up_to(transfer, y)
+        went_back = self._advance(mv, x, slot)
+        if not self.tree_space:
+            self.backtracks += went_back & ~self.in_run
+            self.in_run[:] = went_back | (self.in_run & ~mv)
         self.steps += 1
         reward, done = self._rewards(stop, idle)
         finished = self._finish(np.flatnonzero(done)) if done.any() else Finished.empty()
