@@ -519,7 +519,14 @@ class BatchEnv:
         to the nearest gold viewpoint (ties: the one nearer the goal), continued along the gold path.
         Panoramic: its next viewpoint. Tree: the candidate x-via-y where y is the last viewpoint of that
         path held by the pointer or an allowed ancestor, and x the viewpoint after it; when no such
-        candidate exists, the tree teacher toward the get-back target (the goal when on the path)."""
+        candidate exists, the tree teacher toward the get-back target (the goal when on the path).
+
+        Example (tests/test_env.py, the comb graph): gold a-b-c-d-e; in the tree space the agent walked
+        a-b-c-d and then took c1-via-c, so the pointer is at c1 and c's children are d and c1. The get-back
+        path is c1-c-d-e; the last of its viewpoints held by the pointer or an allowed ancestor is c, and the
+        label would be d-via-c, but d is c's child (outside the candidates: it is in c's tree
+        neighbourhood). The fallback is the tree teacher toward c, which picks b1-via-b (walk c1-c-b, the
+        edge b-b1, then b1-b-c), the cheapest candidate that leads back toward the gold path."""
         w, obs = self.world, self.obs
         gold = self.ep_gold[self.ep]
         n = self.ep_len[self.ep]
