@@ -115,6 +115,7 @@ class BatchEnv:
         keep = min(D, C - 1)
         self.pan_nvalid = np.minimum(w.degree, C - 1)
         self.pan_dropped = w.degree - self.pan_nvalid
+        self._pan_can_drop = bool(self.pan_dropped.any())
         first = 1 if avast else 0
         self.pan_cand = np.full((G, C), -1, dtype=np.int64)
         self.pan_slot = np.full((G, C), -1, dtype=np.int64)
@@ -146,6 +147,9 @@ class BatchEnv:
         self._tree0[2, 0] = 0  # the root is stood on at time 0
         self.t_anc = np.zeros((B, N, N), dtype=bool)  # t_anc[b, n, m]: m is a proper ancestor of n
         self.t_cum = np.zeros((B, N))  # length of the tree path from the root to each node
+        # t_excl[b, n, k]: neighbour slot k of node n's viewpoint is in n's tree neighbourhood (its parent's
+        # or a child's viewpoint): kept as nodes are created, so the tree space's exclusions are one gather
+        self.t_excl = np.zeros((B, N, self.world.max_degree), dtype=bool)
         self.traj = np.zeros((B, T), dtype=np.int64)  # node walked at each time step (traj[:, 0] = root)
         self.in_run = np.zeros(B, dtype=bool)
         self.full_row = np.zeros((B, R + 1))
@@ -189,6 +193,7 @@ class BatchEnv:
         self.t_vp[b, 0] = self.ep_start[ep]
         self.t_anc[b] = False
         self.t_cum[b] = 0.0
+        self.t_excl[b] = False
         self.in_run[b] = False
         self.full_row[b] = self.ep_root_row[ep]
         if self.node_row is not None:
@@ -255,9 +260,13 @@ class BatchEnv:
             self.t_parent[bn, n] = pn
             self.t_vp[bn, n] = x[bn]
             self.t_depth[bn, n] = self.t_depth[bn, pn] + 1
-            self.t_anc[bn, n] = self.t_anc[bn, pn]
-            self.t_anc[bn, n, pn] = True
-            self.t_cum[bn, n] = self.t_cum[bn, pn] + length[bn]
+            if self.tree_space:  # only the tree space's candidates and teacher read these
+                self.t_anc[bn, n] = self.t_anc[bn, pn]
+                self.t_anc[bn, n, pn] = True
+                self.t_cum[bn, n] = self.t_cum[bn, pn] + length[bn]
+                self.t_excl[bn, pn, slot[bn]] = True
+                back = np.argmax(w.nbr[x[bn]] == cur[bn, None], axis=1)
+                self.t_excl[bn, n, back] = True
             if self.node_row is not None:
                 self.node_row[bn, n] = self._dtw_step(self.node_row[bn, pn], cost[bn])
             self.t_size[bn] = n + 1
@@ -408,16 +417,17 @@ class BatchEnv:
         else:
             cur = self.cur
             cand, slot, n_valid = self.pan_cand[cur], self.pan_slot[cur], self.pan_nvalid[cur]
-            self.dropped_candidates += int(self.pan_dropped[cur].sum())
+            if self._pan_can_drop:
+                self.dropped_candidates += int(self.pan_dropped[cur].sum())
             mask = self.pan_mask[cur]
             ok = slot >= 0
             src = np.where(ok, self.ptr[:, None], -1)
             heading, elevation = self.pan_heading[cur], self.pan_elevation[cur]
         self._cand_slot = slot
         rel = heading - self.heading[:, None]  # both in [0, 2pi): wrap the difference to [-pi, pi)
-        rel[rel >= math.pi] -= 2 * math.pi
-        rel[rel < -math.pi] += 2 * math.pi
-        rel[~ok] = 0.0
+        rel -= (2 * math.pi) * (rel >= math.pi)
+        rel += (2 * math.pi) * (rel < -math.pi)
+        rel *= ok
         stop_index = np.zeros(self.B, dtype=np.int64) if self.config.candidate_order == "avast" else n_valid
         obs = {
             "episode": self.ep.copy(),
@@ -436,6 +446,8 @@ class BatchEnv:
             "tree_depth": self.t_depth.copy(),
             "tree_viewpoint": self.t_vp.copy(),
             "steps": self.steps.copy(),
+            "history": self.traj.copy(),  # tree node at each time step (valid below history_len)
+            "history_len": self.traj_len.copy(),
         }
         if self.vocab is not None:
             obs["instruction"] = self.ep_tokens[self.ep]
@@ -443,19 +455,18 @@ class BatchEnv:
 
     def _layout(self, cand: np.ndarray, src: np.ndarray, slot: np.ndarray, valid: np.ndarray):
         """Compact valid candidates (kept in order) into C - 1 action slots plus STOP (last, or first for
-        the AVAST order); counts what did not fit (the least recent via-nodes come last, so they drop)."""
+        the AVAST order); counts what did not fit (the least recent via-nodes come last, so they drop).
+        Compaction is a prefix count and one scatter (no sort)."""
         B, C = self.B, self.C
-        order = np.argsort(~valid, axis=1, kind="stable")[:, : C - 1]
-        n_all = valid.sum(axis=1)
+        pos = np.cumsum(valid, axis=1) - 1
+        n_all = pos[:, -1] + 1
         n_valid = np.minimum(n_all, C - 1)
         self.dropped_candidates += int((n_all - n_valid).sum())
-        take = np.arange(order.shape[1])[None, :] < n_valid[:, None]
+        keep = valid & (pos < C - 1)
+        rows, cols = np.nonzero(keep)
         first = 1 if self.config.candidate_order == "avast" else 0
-        out = []
-        for a in (cand, src, slot):
-            c = np.full((B, C), -1, dtype=np.int64)
-            c[:, first:first + order.shape[1]] = np.where(take, np.take_along_axis(a, order, axis=1), -1)
-            out.append(c)
+        out = np.full((3, B, C), -1, dtype=np.int64)
+        out[:, rows, pos[rows, cols] + first] = np.stack([cand[rows, cols], src[rows, cols], slot[rows, cols]])
         return out[0], out[1], out[2], n_valid
 
     def _tree_candidates(self):
@@ -466,7 +477,7 @@ class BatchEnv:
         rec = np.where(anc, self.t_recency, -1)
         k = N if self.k is None else self.k
         top = np.argsort(-rec, axis=1, kind="stable")[:, :k]
-        top_ok = np.take_along_axis(rec, top, axis=1) >= 0
+        top_ok = rec[ar, top] >= 0
         ys = np.concatenate([self.ptr[:, None], np.where(top_ok, top, -1)], axis=1)  # (B, G)
         self.via_nodes = ys
         y_ok = ys >= 0
@@ -477,13 +488,10 @@ class BatchEnv:
         else:
             nb = w.nbr[yvp]
             slot = np.broadcast_to(np.arange(w.max_degree), nb.shape)
-        # tree neighbourhood of each y: its parent's and children's viewpoints
-        par = self.t_parent[ar, ysafe]
-        par_vp = np.where(par >= 0, self.t_vp[ar, np.maximum(par, 0)], -2)
-        is_kid = self.t_parent[:, None, :] == ys[:, :, None]  # (B, G, N)
-        kid_vp = np.where(is_kid, self.t_vp[:, None, :], -2)
-        excluded = (nb == par_vp[:, :, None]) | (nb[:, :, :, None] == kid_vp[:, :, None, :]).any(axis=3)
-        valid = (nb >= 0) & ~excluded & y_ok[:, :, None]
+        excl = self.t_excl[ar, ysafe]  # (B, G, D) in nearest_view slots: the tree neighbourhood of each y
+        if self.config.candidate_order == "avast":
+            excl = np.take_along_axis(excl, np.maximum(slot, 0), axis=2)
+        valid = (nb >= 0) & ~excl & y_ok[:, :, None]
         G = ys.shape[1]
         src = np.broadcast_to(ys[:, :, None], nb.shape)
         flat = lambda a: a.reshape(B, G * w.max_degree)  # noqa: E731

@@ -1,0 +1,149 @@
+"""The one Policy interface used by rollout workers, the learner, evaluation and the HTTP endpoint.
+
+A policy is a ``torch.nn.Module`` with:
+
+- ``encode_language(tokens, lengths) -> Language``: the instruction, encoded once per episode (cached by
+  the caller and passed to every step);
+- ``initial_state(language) -> state``: the recurrent state at the start (``None`` for stateless models);
+- ``act(language, state, inputs) -> StepOutput``: one decision for a batch: logits over the candidates
+  (masked entries at -inf), a value estimate, twin Q values over the candidates (SAC-discrete), the new
+  state and model-specific auxiliary terms;
+- ``evaluate(language, inputs, valid) -> StepOutput``: every step of stored episodes at once
+  (inputs with leading dims (B, T), ``valid`` (B, T)), with gradients: what the learner trains on;
+- ``save(path, vocab)`` / ``load_policy(path)``: weights as safetensors plus a JSON of the config and the
+  vocabulary, so loading runs no pickled code.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from ..data.errors import DataError
+from ..data.paths import atomic_write_bytes
+from ..data.tokenizer import Vocabulary
+from .inputs import StepInputs
+
+FORMAT = "vlndist-policy-1"
+NEG_INF = float("-inf")
+
+
+@dataclass
+class Language:
+    """An encoded instruction batch: ``tokens`` (B, L, H), ``mask`` (B, L) bool, ``summary`` (B, H) and
+    whatever else a model keeps (``extra``)."""
+
+    tokens: torch.Tensor
+    mask: torch.Tensor
+    summary: torch.Tensor
+    extra: dict = field(default_factory=dict)
+
+    def select(self, index) -> "Language":
+        return Language(self.tokens[index], self.mask[index], self.summary[index],
+                        {k: v[index] for k, v in self.extra.items()})
+
+    def repeat_steps(self, t: int) -> "Language":
+        """(B, ...) -> (B * t, ...): row b repeated for each of its t steps."""
+        rep = lambda x: x.repeat_interleave(t, dim=0)  # noqa: E731
+        return Language(rep(self.tokens), rep(self.mask), rep(self.summary), {k: rep(v) for k, v in self.extra.items()})
+
+
+@dataclass
+class StepOutput:
+    logits: torch.Tensor
+    value: torch.Tensor
+    q1: torch.Tensor
+    q2: torch.Tensor
+    state: object = None
+    aux: dict = field(default_factory=dict)
+
+
+def masked_logits(scores: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    return scores.masked_fill(~mask, NEG_INF)
+
+
+class Policy(nn.Module):
+    """Base class: subclasses set ``name`` and ``config`` and implement the methods in the module doc."""
+
+    name = "policy"
+
+    def __init__(self, config, vocab_size: int, feature_dim: int):
+        super().__init__()
+        self.config = config
+        self.vocab_size = vocab_size
+        self.feature_dim = feature_dim
+
+    def encode_language(self, tokens: torch.Tensor, lengths: torch.Tensor) -> Language:
+        raise NotImplementedError
+
+    def initial_state(self, language: Language):
+        return None
+
+    def act(self, language: Language, state, inputs: StepInputs) -> StepOutput:
+        raise NotImplementedError
+
+    def evaluate(self, language: Language, inputs: StepInputs, valid: torch.Tensor) -> StepOutput:
+        """Default for recurrent models: act step by step through time (B, T)."""
+        B, T = inputs.lead
+        state = self.initial_state(language)
+        outs = []
+        for t in range(T):
+            out = self.act(language, state, inputs.select((slice(None), t)))
+            outs.append(out)
+            state = out.state
+        stack = lambda k: torch.stack([getattr(o, k) for o in outs], dim=1)  # noqa: E731
+        aux = {k: torch.stack([o.aux[k] for o in outs], dim=1) for k in outs[0].aux} if outs else {}
+        return StepOutput(stack("logits"), stack("value"), stack("q1"), stack("q2"), state, aux)
+
+    # --- persistence ----------------------------------------------------------------------------------
+    def save(self, path: str | Path, vocab: Vocabulary, extra: dict | None = None) -> None:
+        """``path/weights.safetensors`` and ``path/policy.json`` (model name, config, vocabulary, feature
+        dim), each written atomically."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        tmp = path / ".weights.safetensors.tmp"
+        save_file(tensors, str(tmp))
+        tmp.replace(path / "weights.safetensors")
+        meta = {"format": FORMAT, "model": self.name, "config": asdict(self.config), "vocab": vocab.to_json(),
+                "feature_dim": self.feature_dim, **(extra or {})}
+        atomic_write_bytes(path / "policy.json", json.dumps(meta, indent=1).encode())
+
+
+def load_policy(path: str | Path, registry: dict | None = None) -> tuple[Policy, Vocabulary, dict]:
+    """Rebuild a saved policy: (policy, vocabulary, metadata). A missing or corrupt file is a DataError
+    naming it; weights are read with safetensors (no pickled code runs)."""
+    from . import MODELS
+
+    path = Path(path)
+    meta_file, weights = path / "policy.json", path / "weights.safetensors"
+    try:
+        meta = json.loads(meta_file.read_bytes())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DataError(meta_file, f"cannot read the policy description: {e}") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise DataError(meta_file, f"not a vlndist policy (expected format {FORMAT!r})")
+    models = registry or MODELS
+    if meta.get("model") not in models:
+        raise DataError(meta_file, f"unknown model {meta.get('model')!r}; known: {', '.join(sorted(models))}")
+    vocab = Vocabulary.from_json(meta["vocab"], str(meta_file))
+    cls, config_cls = models[meta["model"]]
+    try:
+        config = config_cls(**meta["config"])
+    except (TypeError, ValueError) as e:
+        raise DataError(meta_file, f"bad model config: {e}") from None
+    policy = cls(config, len(vocab), int(meta["feature_dim"]))
+    try:
+        state = load_file(str(weights))
+    except Exception as e:  # safetensors raises its own error types for truncated or foreign files
+        raise DataError(weights, f"cannot read the weights: {e}") from None
+    try:
+        policy.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise DataError(weights, f"weights do not match the model: {str(e).splitlines()[0]}") from None
+    return policy, vocab, meta

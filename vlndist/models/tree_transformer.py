@@ -1,0 +1,244 @@
+"""Tree-Transformer policy (tree paper, ``../shared/papers/tree-structured-trajectory-encoding.txt``,
+sections "Tree-Transformer" and "The Holistic Agent").
+
+A cross-modal transformer in the LXMERT style (Tan and Bansal 2019): the instruction is encoded once per
+episode by language self-attention layers; then, at every step, cross-modal layers let the visual stream
+attend to the language and the language to the visual stream, each followed by its own self-attention and
+feed-forward. In the visual stream (section "Tree-Transformer"):
+
+- "Position Embedding -> Depth Embedding": each tree node gets a learned embedding of its depth;
+- "Dense Attention -> Tree-based Attention": a node attends only to itself, its ancestors and its
+  descendants (:func:`tree_attention_mask`);
+- candidate views enter "as virtual nodes ... connected to the corresponding node as virtual leaf nodes"
+  (section "The Holistic Agent"): a candidate sees itself, the node it leaves from and that node's
+  ancestors, and is seen by them; candidates do not see each other. STOP is a learned embedding entering
+  as a virtual leaf of the current node;
+- "we fuse the language representation (the CLS token) with each candidate view feature, and use a simple
+  two-layer fully-connected network to predict a scalar score".
+
+Flags reproduce Table 2's ablations: ``depth_embedding`` (off: position embeddings by node creation order),
+``tree_attention`` (off: dense attention over the same tokens); both off is the paper's "w/o both".
+``history="sequence"`` is Table 2's "Baseline": every step appended in time order (backtracks included)
+with position embeddings and dense attention, candidates attached after the last step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .core import Language, Policy, StepOutput, masked_logits
+from .inputs import StepInputs
+
+ANGLE_TILE = 32  # (sin h, cos h, sin e, cos e) tiled to 128 values
+
+
+@dataclass(frozen=True)
+class TreeTransformerConfig:
+    hidden: int = 128
+    heads: int = 4
+    language_layers: int = 2
+    cross_layers: int = 2
+    ffn: int = 256
+    dropout: float = 0.0
+    max_depth: int = 64
+    max_positions: int = 512
+    max_words: int = 128
+    depth_embedding: bool = True
+    tree_attention: bool = True
+    history: str = "tree"
+
+    def __post_init__(self):
+        for name in ("hidden", "heads", "ffn", "max_depth", "max_positions", "max_words"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"TreeTransformerConfig.{name} must be a positive int, got {getattr(self, name)!r}")
+        if self.hidden % self.heads:
+            raise ValueError(f"TreeTransformerConfig.hidden ({self.hidden}) must be divisible by heads ({self.heads})")
+        if self.history not in ("tree", "sequence"):
+            raise ValueError(f"TreeTransformerConfig.history must be 'tree' or 'sequence', got {self.history!r}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"TreeTransformerConfig.dropout must be in [0, 1), got {self.dropout!r}")
+
+
+def ancestor_matrix(parent: torch.Tensor, node_mask: torch.Tensor) -> torch.Tensor:
+    """(B, N, N) bool: ``A[b, i, j]`` when node j is node i or one of its ancestors."""
+    B, N = parent.shape
+    eye = torch.eye(N, dtype=torch.bool, device=parent.device).expand(B, N, N)
+    anc = eye.clone()
+    cur = parent.clamp(min=0)
+    alive = (parent >= 0) & node_mask
+    rows = torch.arange(N, device=parent.device).expand(B, N)
+    for _ in range(N - 1):
+        if not alive.any():
+            break
+        anc |= F.one_hot(cur, N).bool() & alive[..., None]
+        nxt = torch.gather(parent, 1, cur)
+        alive = alive & (nxt >= 0)
+        cur = nxt.clamp(min=0)
+    del rows
+    return anc
+
+
+def tree_attention_mask(parent: torch.Tensor, node_mask: torch.Tensor, cand_node: torch.Tensor,
+                        cand_mask: torch.Tensor, tree: bool = True) -> torch.Tensor:
+    """(B, N + C, N + C) bool "may attend" mask over tree nodes then candidate leaves.
+
+    With ``tree``: node i sees node j iff j is i, an ancestor or a descendant of i; the candidate leaf c of
+    node n sees itself, n and n's ancestors, and is seen by them (it is their descendant); siblings and other
+    branches are invisible. Without: every existing token sees every existing token (dense)."""
+    B, N = parent.shape
+    C = cand_node.shape[1]
+    exist = torch.cat([node_mask, cand_mask], dim=1)
+    if not tree:
+        m = exist[:, :, None] & exist[:, None, :]
+    else:
+        anc = ancestor_matrix(parent, node_mask)  # anc[i, j]: j ancestor-or-self of i
+        nn_ = anc | anc.transpose(1, 2)
+        # leaf c of node n: its "ancestors-or-self" are n's ancestors-or-self
+        leaf_anc = torch.gather(anc, 1, cand_node.clamp(min=0)[..., None].expand(B, C, N))  # (B, C, N)
+        top = torch.cat([nn_, leaf_anc.transpose(1, 2)], dim=2)  # nodes see their descendant leaves
+        bottom = torch.cat([leaf_anc, torch.eye(C, dtype=torch.bool, device=parent.device).expand(B, C, C)], dim=2)
+        m = torch.cat([top, bottom], dim=1) & exist[:, :, None] & exist[:, None, :]
+    # a padding row must still attend somewhere (to itself) so softmax stays finite
+    return m | torch.eye(N + C, dtype=torch.bool, device=parent.device)
+
+
+class _Attention(nn.Module):
+    def __init__(self, h: int, heads: int, dropout: float):
+        super().__init__()
+        self.heads, self.dropout = heads, dropout
+        self.q, self.kv, self.out = nn.Linear(h, h), nn.Linear(h, 2 * h), nn.Linear(h, h)
+
+    def forward(self, x, ctx, allowed):
+        B, Lq, H = x.shape
+        h = self.heads
+        q = self.q(x).view(B, Lq, h, H // h).transpose(1, 2)
+        k, v = self.kv(ctx).view(B, ctx.shape[1], 2, h, H // h).permute(2, 0, 3, 1, 4)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed[:, None], dropout_p=self.dropout if self.training else 0.0)
+        return self.out(y.transpose(1, 2).reshape(B, Lq, H))
+
+
+class _Block(nn.Module):
+    """Post-norm residual block: optional cross-attention, self-attention, feed-forward."""
+
+    def __init__(self, h: int, heads: int, ffn: int, dropout: float, cross: bool):
+        super().__init__()
+        self.cross = _Attention(h, heads, dropout) if cross else None
+        self.self_attn = _Attention(h, heads, dropout)
+        self.ff = nn.Sequential(nn.Linear(h, ffn), nn.GELU(), nn.Linear(ffn, h))
+        self.norms = nn.ModuleList(nn.LayerNorm(h) for _ in range(3 if cross else 2))
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x, self_mask, ctx=None, ctx_mask=None):
+        i = 0
+        if self.cross is not None:
+            x = self.norms[i](x + self.drop(self.cross(x, ctx, ctx_mask)))
+            i += 1
+        x = self.norms[i](x + self.drop(self.self_attn(x, x, self_mask)))
+        return self.norms[i + 1](x + self.drop(self.ff(x)))
+
+
+class TreeTransformer(Policy):
+    name = "tree_transformer"
+
+    def __init__(self, config: TreeTransformerConfig, vocab_size: int, feature_dim: int):
+        super().__init__(config, vocab_size, feature_dim)
+        c, h = config, config.hidden
+        self.word = nn.Embedding(vocab_size, h, padding_idx=0)
+        self.word_pos = nn.Embedding(c.max_words, h)
+        self.lang_layers = nn.ModuleList(_Block(h, c.heads, c.ffn, c.dropout, cross=False) for _ in range(c.language_layers))
+        self.feat = nn.Linear(feature_dim, h)
+        self.angle = nn.Linear(4 * ANGLE_TILE, h)
+        self.pano_query = nn.Linear(h, h)
+        self.kind = nn.Embedding(3, h)  # tree node, candidate leaf, the current node
+        self.depth = nn.Embedding(c.max_depth, h)
+        self.position = nn.Embedding(c.max_positions, h)
+        self.stop = nn.Parameter(torch.zeros(h))
+        nn.init.normal_(self.stop, std=0.02)
+        self.visual_norm = nn.LayerNorm(h)
+        self.vis_layers = nn.ModuleList(_Block(h, c.heads, c.ffn, c.dropout, cross=True) for _ in range(c.cross_layers))
+        self.txt_layers = nn.ModuleList(_Block(h, c.heads, c.ffn, c.dropout, cross=True) for _ in range(c.cross_layers))
+        mlp = lambda out: nn.Sequential(nn.Linear(h, h), nn.GELU(), nn.Linear(h, out))  # noqa: E731
+        self.score, self.q1_head, self.q2_head, self.value_head = mlp(1), mlp(1), mlp(1), mlp(1)
+
+    # --- language, once per episode -------------------------------------------------------------------
+    def encode_language(self, tokens: torch.Tensor, lengths: torch.Tensor) -> Language:
+        L = int(lengths.max()) if len(lengths) else 1
+        tokens = tokens[:, :L]  # trim the padding the whole batch shares
+        mask = torch.arange(L, device=tokens.device)[None, :] < lengths[:, None]
+        x = self.word(tokens) + self.word_pos(torch.arange(L, device=tokens.device))[None]
+        allowed = mask[:, None, :].expand(-1, L, L) | torch.eye(L, dtype=torch.bool, device=tokens.device)
+        for layer in self.lang_layers:
+            x = layer(x, allowed)
+        return Language(tokens=x, mask=mask, summary=x[:, 0])
+
+    # --- one decision ---------------------------------------------------------------------------------
+    def _angle(self, a: torch.Tensor) -> torch.Tensor:
+        return self.angle(a.repeat_interleave(1, dim=-1).repeat(*([1] * (a.dim() - 1)), ANGLE_TILE))
+
+    def _visual_tokens(self, x: StepInputs):
+        """Visual tokens (B, M, H), their may-attend mask (B, M, M), existence (B, M), and where the
+        candidates sit among them (index of the first candidate token)."""
+        c = self.config
+        B, N = x.tree_parent.shape
+        # the current panorama, attention-pooled with the pointer node as query, goes into the pointer node
+        pano = self.feat(x.pano) + self._angle(x.view_angle)
+        nodes = self.feat(x.node_feat) + self._angle(x.node_angle) + self.kind.weight[0]
+        cur = F.one_hot(x.pointer, N).to(nodes.dtype)[..., None]
+        q = self.pano_query(torch.einsum("bnh,bn->bh", nodes, cur[..., 0]))
+        att = torch.softmax(torch.einsum("bh,bvh->bv", q, pano) / pano.shape[-1] ** 0.5, dim=-1)
+        nodes = nodes + cur * (torch.einsum("bv,bvh->bh", att, pano)[:, None] + self.kind.weight[2])
+        cand = self.feat(x.cand_feat) + self._angle(x.cand_angle) + self.kind.weight[1]
+        cand = torch.where(x.stop_mask[..., None], self.stop.expand_as(cand), cand)
+        cand_depth = torch.gather(x.tree_depth, 1, x.cand_node) + 1
+        if c.history == "sequence":
+            T = x.history.shape[1]
+            seq = torch.gather(nodes, 1, x.history[..., None].expand(-1, -1, nodes.shape[-1]))
+            seq = seq + self.position(torch.arange(T, device=seq.device).clamp(max=c.max_positions - 1))[None]
+            last = x.history_mask.sum(dim=1).clamp(min=1)
+            cand = cand + self.position((last[:, None].expand_as(x.cand_node)).clamp(max=c.max_positions - 1))
+            tokens = torch.cat([seq, cand], dim=1)
+            exist = torch.cat([x.history_mask, x.cand_mask], dim=1)
+            allowed = exist[:, :, None] & exist[:, None, :]
+            allowed = allowed | torch.eye(tokens.shape[1], dtype=torch.bool, device=tokens.device)
+            return self.visual_norm(tokens), allowed, exist, T
+        if c.depth_embedding:
+            nodes = nodes + self.depth(x.tree_depth.clamp(max=c.max_depth - 1))
+            cand = cand + self.depth(cand_depth.clamp(max=c.max_depth - 1))
+        else:
+            idx = torch.arange(N, device=nodes.device)
+            nodes = nodes + self.position(idx)[None]
+            cand = cand + self.position(torch.full_like(x.cand_node, min(N, c.max_positions - 1)))
+        tokens = torch.cat([nodes, cand], dim=1)
+        allowed = tree_attention_mask(x.tree_parent, x.node_mask, x.cand_node, x.cand_mask, tree=c.tree_attention)
+        exist = torch.cat([x.node_mask, x.cand_mask], dim=1)
+        return self.visual_norm(tokens), allowed, exist, N
+
+    def act(self, language: Language, state, inputs: StepInputs) -> StepOutput:
+        vis, vis_allowed, vis_exist, first = self._visual_tokens(inputs)
+        txt, txt_mask = language.tokens, language.mask
+        Lt, M = txt.shape[1], vis.shape[1]
+        eye_t = torch.eye(Lt, dtype=torch.bool, device=txt.device)
+        txt_self = (txt_mask[:, None, :] | eye_t).expand(-1, Lt, Lt)
+        to_txt = txt_mask[:, None, :].expand(-1, M, Lt)
+        to_vis = vis_exist[:, None, :].expand(-1, Lt, M)
+        for vl, tl in zip(self.vis_layers, self.txt_layers):
+            vis, txt = vl(vis, vis_allowed, txt, to_txt), tl(txt, txt_self, vis, to_vis)
+        cls = txt[:, 0]
+        cand = vis[:, first:]
+        fused = cls[:, None, :] * cand
+        logits = masked_logits(self.score(fused).squeeze(-1), inputs.cand_mask)
+        q1 = self.q1_head(fused).squeeze(-1).masked_fill(~inputs.cand_mask, 0.0)
+        q2 = self.q2_head(fused).squeeze(-1).masked_fill(~inputs.cand_mask, 0.0)
+        value = self.value_head(cls).squeeze(-1)
+        return StepOutput(logits, value, q1, q2, None, {})
+
+    def evaluate(self, language: Language, inputs: StepInputs, valid: torch.Tensor) -> StepOutput:
+        """Stateless given the tree: every step of every episode in one batched forward."""
+        B, T = inputs.lead
+        out = self.act(language.repeat_steps(T), None, inputs.flatten())
+        shape = lambda t: t.reshape((B, T) + tuple(t.shape[1:]))  # noqa: E731
+        return StepOutput(shape(out.logits), shape(out.value), shape(out.q1), shape(out.q2), None, {})
