@@ -126,6 +126,10 @@ class BatchEnv:
         self.pan_heading = np.where(ok, w.nbr_heading[rows, np.maximum(self.pan_slot, 0)], 0.0)
         self.pan_elevation = np.where(ok, w.nbr_elevation[rows, np.maximum(self.pan_slot, 0)], 0.0).astype(np.float32)
         self.pan_mask = np.arange(C)[None, :] <= self.pan_nvalid[:, None]
+        # one int and one float table, so an observation is two gathers: (cand, slot, stop index / count)
+        # and (heading, elevation)
+        self.pan_int = np.concatenate([self.pan_cand, self.pan_slot, self.pan_nvalid[:, None]], axis=1)
+        self.pan_float = np.concatenate([self.pan_heading, self.pan_elevation], axis=1)
 
     def _alloc(self) -> None:
         """Slot state in a few arrays with named column views, so starting an episode in many slots at
@@ -152,7 +156,7 @@ class BatchEnv:
         self.t_excl = np.zeros((B, N, self.world.max_degree), dtype=bool)
         self.traj = np.zeros((B, T), dtype=np.int64)  # node walked at each time step (traj[:, 0] = root)
         self.in_run = np.zeros(B, dtype=bool)
-        self.full_row = np.zeros((B, R + 1))
+        self.full_row = np.zeros((R + 1, B))  # transposed: the cumulative minimum runs across the batch
         self.node_row = np.zeros((B, N, R + 1)) if self.config.reward == "tree_ndtw" else None
         self._ar = np.arange(B)
         self._jr = np.arange(R)
@@ -195,13 +199,13 @@ class BatchEnv:
         self.t_cum[b] = 0.0
         self.t_excl[b] = False
         self.in_run[b] = False
-        self.full_row[b] = self.ep_root_row[ep]
+        self.full_row[:, b] = self.ep_root_row[ep].T
         if self.node_row is not None:
             self.node_row[b, 0] = self.ep_root_row[ep]
         if self.config.forced_errors:
             self._force_errors(b)
             self.prev_dist[b] = self.goal_dist[b]
-            self.prev_full[b] = self._ndtw(self.full_row[b], b)
+            self.prev_full[b] = self._full_ndtw(b)
             self.prev_tree[b] = self._tree_ndtw(b)
 
     # --- the move primitive ---------------------------------------------------------------------------
@@ -226,6 +230,10 @@ class BatchEnv:
     def _ndtw(self, rows: np.ndarray, b: np.ndarray) -> np.ndarray:
         n = self.glen[b]
         return np.exp(-rows[np.arange(len(b)), n] / (n * M.SUCCESS_DISTANCE))
+
+    def _full_ndtw(self, b: np.ndarray) -> np.ndarray:
+        n = self.glen[b]
+        return np.exp(-self.full_row[n, b] / (n * M.SUCCESS_DISTANCE))
 
     def _tree_ndtw(self, b: np.ndarray) -> np.ndarray:
         if self.node_row is None:
@@ -275,7 +283,7 @@ class BatchEnv:
         self.traj[ar, self.traj_len] = nxt  # past the end (not counted) where the slot stays
         self.traj_len += mv
         self.tl += length
-        self.full_row[:] = np.where(mv[:, None], self._dtw_step(self.full_row, cost), self.full_row)
+        self.full_row[:] = np.where(mv[None, :], _dtw_step_t(self.full_row, cost.T), self.full_row)
         d = cost[ar, self.glen - 1]  # the same distance where the slot stays (x = cur)
         self.goal_dist[:] = d
         np.minimum(self.min_goal, d, out=self.min_goal)
@@ -365,7 +373,7 @@ class BatchEnv:
         if cfg.reward == "distance":
             step_r, end_r = self.prev_dist - d, success.astype(float)
         else:
-            full = self._ndtw(self.full_row, ar)
+            full = self._full_ndtw(ar)
             if cfg.reward == "ndtw":
                 step_r, end_r = full - self.prev_full, success + full
             elif cfg.reward == "tree_ndtw":
@@ -383,17 +391,10 @@ class BatchEnv:
     def _finish(self, b: np.ndarray) -> "Finished":
         """Metrics of the episodes that end now (vectorised), then refill their slots."""
         ep = self.ep[b]
-        ne = self.goal_dist[b]
-        sr = (ne < M.SUCCESS_DISTANCE).astype(float)
-        short, tl = self.ep_shortest[ep], self.tl[b]
-        longest = np.maximum(short, tl)
-        spl = sr * np.where(longest > 0, short / np.where(longest > 0, longest, 1.0), 1.0)
-        ndtw = self._ndtw(self.full_row[b], b)
-        metrics = {"ne": ne, "sr": sr, "osr": (self.min_goal[b] < M.SUCCESS_DISTANCE).astype(float), "tl": tl,
-                   "spl": spl, "ndtw": ndtw, "sdtw": ndtw * sr, "backtracks": self.backtracks[b].copy(),
-                   "steps": self.steps[b].copy()}
         n = self.traj_len[b]
-        done = Finished(self, b.copy(), ep.copy(), metrics, self.traj[b, : int(n.max())], self.t_vp[b], n.copy())
+        raw = {"ne": self.goal_dist[b], "tl": self.tl[b], "min_goal": self.min_goal[b], "ndtw": self._full_ndtw(b),
+               "backtracks": self.backtracks[b], "steps": self.steps[b]}
+        done = Finished(self, b, ep, raw, self.traj[b, : int(n.max())], self.t_vp[b], n)
         if self.autoreset:
             self._start(b)
         return done
@@ -416,13 +417,15 @@ class BatchEnv:
             elevation = np.where(ok, self.world.nbr_elevation[src_vp, np.maximum(slot, 0)], 0.0).astype(np.float32)
         else:
             cur = self.cur
-            cand, slot, n_valid = self.pan_cand[cur], self.pan_slot[cur], self.pan_nvalid[cur]
+            C = self.C
+            ints, floats = self.pan_int[cur], self.pan_float[cur]
+            cand, slot, n_valid = ints[:, :C], ints[:, C:2 * C], ints[:, 2 * C]
             if self._pan_can_drop:
                 self.dropped_candidates += int(self.pan_dropped[cur].sum())
             mask = self.pan_mask[cur]
             ok = slot >= 0
             src = np.where(ok, self.ptr[:, None], -1)
-            heading, elevation = self.pan_heading[cur], self.pan_elevation[cur]
+            heading, elevation = floats[:, :C], floats[:, C:].astype(np.float32)
         self._cand_slot = slot
         rel = heading - self.heading[:, None]  # both in [0, 2pi): wrap the difference to [-pi, pi)
         rel -= (2 * math.pi) * (rel >= math.pi)
@@ -575,17 +578,46 @@ class BatchEnv:
         return acts
 
 
+def _dtw_step_t(prev: np.ndarray, cost: np.ndarray) -> np.ndarray:
+    """:meth:`BatchEnv._dtw_step` on transposed rows: ``prev`` (R + 1, B), ``cost`` (R, B)."""
+    new = np.empty_like(prev)
+    new[0] = INF
+    s = np.cumsum(cost, axis=0)
+    best = np.minimum(prev[1:], prev[:-1])
+    best[1:] -= s[:-1]
+    np.minimum.accumulate(best, axis=0, out=best)
+    np.add(s, best, out=new[1:])
+    return new
+
+
 class Finished:
     """The episodes that ended in one step, as arrays: ``slots``, ``episodes`` (indices into
     ``env.episodes``), ``metrics`` (name -> (F,) array), ``walks`` (F, T) global viewpoints with ``lengths``.
     ``records()`` gives one dict per episode (instr_id, trajectory ids, metrics as floats; with
     ``full_metrics`` also CLS and the analyses)."""
 
-    __slots__ = ("env", "slots", "episodes", "metrics", "_nodes", "_node_vp", "lengths")
+    __slots__ = ("env", "slots", "episodes", "_raw", "_metrics", "_nodes", "_node_vp", "lengths")
 
-    def __init__(self, env, slots, episodes, metrics, nodes, node_vp, lengths):
-        self.env, self.slots, self.episodes, self.metrics = env, slots, episodes, metrics
+    def __init__(self, env, slots, episodes, raw, nodes, node_vp, lengths):
+        self.env, self.slots, self.episodes, self._raw, self._metrics = env, slots, episodes, raw, None
         self._nodes, self._node_vp, self.lengths = nodes, node_vp, lengths
+
+    @property
+    def metrics(self) -> dict:
+        """Per-episode metric arrays (computed on first use, off the stepping path)."""
+        if self._metrics is None:
+            r = self._raw
+            if not r:
+                return {}
+            ne, tl = r["ne"], r["tl"]
+            sr = (ne < M.SUCCESS_DISTANCE).astype(float)
+            short = self.env.ep_shortest[self.episodes]
+            longest = np.maximum(short, tl)
+            spl = sr * np.where(longest > 0, short / np.where(longest > 0, longest, 1.0), 1.0)
+            self._metrics = {"ne": ne, "sr": sr, "osr": (r["min_goal"] < M.SUCCESS_DISTANCE).astype(float),
+                             "tl": tl, "spl": spl, "ndtw": r["ndtw"], "sdtw": r["ndtw"] * sr,
+                             "backtracks": r["backtracks"], "steps": r["steps"]}
+        return self._metrics
 
     @property
     def walks(self) -> np.ndarray:
