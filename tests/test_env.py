@@ -243,3 +243,14 @@ def test_bad_actions_are_named(comb):
         env.step(np.array([9]))
     with pytest.raises(ValueError, match="env option reward='dist' is invalid"):
         EnvConfig(reward="dist")
+
+
+def test_candidates_beyond_max_candidates_drop_the_least_recent_via_nodes(comb):
+    env = make(comb, action_space="tree", tree_k="all", max_candidates=5)
+    walk(env, "b", "c", "d")
+    before = env.dropped_candidates
+    env._observe()  # the same state observed again: count the drops of one observation
+    pairs = candidate_pairs(env)
+    # d's own three moves and c1-via-c (the most recent ancestor) fit; b1 via b, a1 and q via a drop
+    assert sorted(pairs[:3]) == [("d1", "d"), ("d2", "d"), ("e", "d")] and pairs[3] == ("c1", "c")
+    assert pairs[4] == "STOP" and env.dropped_candidates - before == 3
