@@ -70,7 +70,6 @@ def ancestor_matrix(parent: torch.Tensor, node_mask: torch.Tensor) -> torch.Tens
     anc = eye.clone()
     cur = parent.clamp(min=0)
     alive = (parent >= 0) & node_mask
-    rows = torch.arange(N, device=parent.device).expand(B, N)
     for _ in range(N - 1):
         if not alive.any():
             break
@@ -78,7 +77,6 @@ def ancestor_matrix(parent: torch.Tensor, node_mask: torch.Tensor) -> torch.Tens
         nxt = torch.gather(parent, 1, cur)
         alive = alive & (nxt >= 0)
         cur = nxt.clamp(min=0)
-    del rows
     return anc
 
 
@@ -154,8 +152,10 @@ class TreeTransformer(Policy):
         self.angle = nn.Linear(4 * ANGLE_TILE, h)
         self.pano_query = nn.Linear(h, h)
         self.kind = nn.Embedding(3, h)  # tree node, candidate leaf, the current node
-        self.depth = nn.Embedding(c.max_depth, h)
-        self.position = nn.Embedding(c.max_positions, h)
+        # only what the configuration uses exists, so "every parameter gets a gradient" holds per variant
+        tree_depth = c.history == "tree" and c.depth_embedding
+        self.depth = nn.Embedding(c.max_depth, h) if tree_depth else None
+        self.position = None if tree_depth else nn.Embedding(c.max_positions, h)
         self.stop = nn.Parameter(torch.zeros(h))
         nn.init.normal_(self.stop, std=0.02)
         self.visual_norm = nn.LayerNorm(h)
@@ -177,7 +177,7 @@ class TreeTransformer(Policy):
 
     # --- one decision ---------------------------------------------------------------------------------
     def _angle(self, a: torch.Tensor) -> torch.Tensor:
-        return self.angle(a.repeat_interleave(1, dim=-1).repeat(*([1] * (a.dim() - 1)), ANGLE_TILE))
+        return self.angle(a.repeat(*([1] * (a.dim() - 1)), ANGLE_TILE))  # tiled as geometry.angle_feature
 
     def _visual_tokens(self, x: StepInputs):
         """Visual tokens (B, M, H), their may-attend mask (B, M, M), existence (B, M), and where the

@@ -1,0 +1,184 @@
+"""Tree-Transformer: the tree attention mask, permutation of sibling branches, ablation flags, gradients,
+save/load, and re-evaluation of stored episodes against acting step by step."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from vlndist.data import DataDir
+from vlndist.data.features import FeatureStore
+from vlndist.data.tokenizer import Vocabulary
+from vlndist.env.batch import BatchEnv
+from vlndist.env.config import EnvConfig
+from vlndist.models import InputBuilder, StepInputs, TreeTransformer, TreeTransformerConfig, load_policy, stack_observations
+from vlndist.models.tree_transformer import tree_attention_mask
+
+D = 16
+SMALL = dict(hidden=32, heads=4, language_layers=1, cross_layers=2, ffn=64)
+
+# root 0; children 1 and 2 (siblings); 3 under 1, 4 under 2; candidates: 0 -> node 3, 1 -> node 4,
+# 2 -> node 0, 3 = STOP (leaf of the pointer, node 3)
+PARENT = [-1, 0, 0, 1, 2]
+CAND_NODE = [3, 4, 0, 3]
+
+
+def make_inputs(parent=PARENT, cand_node=CAND_NODE, depth=None, pointer=3, seed=0, n_pad=1, c_pad=1) -> StepInputs:
+    g = torch.Generator().manual_seed(seed)
+    n, c = len(parent), len(cand_node)
+    N, C = n + n_pad, c + c_pad
+    par = torch.full((1, N), -1, dtype=torch.long)
+    par[0, :n] = torch.tensor(parent)
+    if depth is None:
+        depth = [0] * n
+        for i in range(1, n):
+            depth[i] = depth[parent[i]] + 1
+    dep = torch.zeros((1, N), dtype=torch.long)
+    dep[0, :n] = torch.tensor(depth)
+    cmask = torch.zeros((1, C), dtype=torch.bool)
+    cmask[0, :c] = True
+    stop = torch.zeros((1, C), dtype=torch.bool)
+    stop[0, c - 1] = True
+    cn = torch.zeros((1, C), dtype=torch.long)
+    cn[0, :c] = torch.tensor(cand_node)
+    nmask = torch.zeros((1, N), dtype=torch.bool)
+    nmask[0, :n] = True
+    rnd = lambda *shape: torch.randn(*shape, generator=g)  # noqa: E731
+    return StepInputs(
+        pano=rnd(1, 36, D), view_angle=rnd(1, 36, 4), cand_feat=rnd(1, C, D), cand_angle=rnd(1, C, 4),
+        cand_mask=cmask, stop_mask=stop, cand_node=cn, node_feat=rnd(1, N, D), node_angle=rnd(1, N, 4),
+        tree_parent=par, tree_depth=dep, node_mask=nmask, pointer=torch.tensor([pointer]),
+        pose=rnd(1, 4), key=torch.zeros((1, 2), dtype=torch.long),
+        history=torch.tensor([[0, 1, 3]]), history_mask=torch.ones((1, 3), dtype=torch.bool),
+    )
+
+
+def model(**kw):
+    torch.manual_seed(0)
+    return TreeTransformer(TreeTransformerConfig(**{**SMALL, **kw}), vocab_size=20, feature_dim=D).eval()
+
+
+def language(m, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    tokens = torch.randint(4, 20, (1, 6), generator=g)
+    tokens[0, 0] = 2
+    return m.encode_language(tokens, torch.tensor([6]))
+
+
+def test_tree_mask_sees_exactly_ancestors_and_descendants():
+    x = make_inputs()
+    m = tree_attention_mask(x.tree_parent, x.node_mask, x.cand_node, x.cand_mask)[0]
+    N = 6
+    sees = lambda i: set(torch.nonzero(m[i]).flatten().tolist())  # noqa: E731
+    assert sees(0) == {0, 1, 2, 3, 4, N + 0, N + 1, N + 2, N + 3}  # the root: everything
+    assert sees(1) == {0, 1, 3, N + 0, N + 3}  # its ancestor, itself, its descendant and the leaves below
+    assert sees(3) == {0, 1, 3, N + 0, N + 3}
+    assert 2 not in sees(1) and 1 not in sees(2) and 4 not in sees(3)  # siblings and other branches
+    assert sees(N + 0) == {N + 0, 3, 1, 0}  # a leaf: itself, its node and that node's ancestors
+    assert sees(N + 1) == {N + 1, 4, 2, 0}
+    assert sees(N + 2) == {N + 2, 0}
+    assert sees(5) == {5} and sees(N + 4) == {N + 4}  # padding sees only itself
+    dense = tree_attention_mask(x.tree_parent, x.node_mask, x.cand_node, x.cand_mask, tree=False)[0]
+    assert dense[1, 2] and dense[N + 0, N + 1]
+
+
+def test_swapping_sibling_branches_permutes_the_outputs():
+    m, x = model(), make_inputs()
+    lang = language(m)
+    # rename nodes 1 <-> 2 and 3 <-> 4: the same tree with the two branches swapped
+    perm = [0, 2, 1, 4, 3, 5]
+    inv = [perm.index(i) for i in range(6)]
+    y = make_inputs(parent=[-1, 0, 0, 1, 2], cand_node=[inv[3], inv[4], 0, inv[3]], pointer=inv[3])
+    for name in ("node_feat", "node_angle"):
+        getattr(y, name)[0] = getattr(x, name)[0, perm]
+    for name in ("pano", "view_angle", "cand_feat", "cand_angle", "pose"):
+        setattr(y, name, getattr(x, name))
+    with torch.no_grad():
+        a, b = m.act(lang, None, x), m.act(lang, None, y)
+    assert torch.allclose(a.logits, b.logits, atol=1e-5) and torch.allclose(a.value, b.value, atol=1e-5)
+    # and the tree mask is what makes it a tree: changing the branch a leaf hangs from changes its score
+    z = make_inputs(cand_node=[4, 4, 0, 3])
+    with torch.no_grad():
+        c = m.act(lang, None, z)
+    assert not torch.allclose(a.logits[0, 0], c.logits[0, 0], atol=1e-4)
+
+
+def test_each_flag_changes_exactly_what_it_names():
+    x = make_inputs()
+    rewired = make_inputs(parent=[-1, 0, 0, 2, 1])  # same depths, different parents
+    deeper = make_inputs(depth=[0, 2, 2, 4, 4])  # same parents, other depth values
+    with torch.no_grad():
+        # tree_attention off: the parents no longer matter (only depths do)
+        m = model(tree_attention=False)
+        lang = language(m)
+        assert torch.allclose(m.act(lang, None, x).logits, m.act(lang, None, rewired).logits, atol=1e-6)
+        assert not torch.allclose(m.act(lang, None, x).logits, m.act(lang, None, deeper).logits, atol=1e-4)
+        # depth_embedding off: the depths no longer matter (only the structure does)
+        m = model(depth_embedding=False)
+        lang = language(m)
+        assert torch.allclose(m.act(lang, None, x).logits, m.act(lang, None, deeper).logits, atol=1e-6)
+        assert not torch.allclose(m.act(lang, None, x).logits, m.act(lang, None, rewired).logits, atol=1e-4)
+        # both on: both matter
+        m = model()
+        lang = language(m)
+        base = m.act(lang, None, x).logits
+        assert not torch.allclose(base, m.act(lang, None, rewired).logits, atol=1e-4)
+        assert not torch.allclose(base, m.act(lang, None, deeper).logits, atol=1e-4)
+
+
+@pytest.mark.parametrize("kw", [{}, {"depth_embedding": False, "tree_attention": False}, {"history": "sequence"}])
+def test_every_parameter_gets_a_gradient(kw):
+    m = model(**kw).train()
+    x = make_inputs()
+    out = m.act(language(m), None, x)
+    loss = out.logits[x.cand_mask].sum() + out.value.sum() + out.q1.sum() + out.q2.sum()
+    loss.backward()
+    missing = [n for n, p in m.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert missing == []
+    assert torch.isinf(out.logits[~x.cand_mask]).all() and torch.isfinite(out.logits[x.cand_mask]).all()
+
+
+def test_save_then_load_gives_identical_outputs(tmp_path):
+    m, x = model(), make_inputs()
+    vocab = Vocabulary([f"w{i}" for i in range(16)])
+    m.save(tmp_path / "policy", vocab)
+    again, vocab2, meta = load_policy(tmp_path / "policy")
+    again.eval()
+    with torch.no_grad():
+        assert torch.equal(m.act(language(m), None, x).logits, again.act(language(again), None, x).logits)
+    assert vocab2.itos == vocab.itos and meta["model"] == "tree_transformer"
+
+
+@pytest.mark.parametrize("kw", [{}, {"history": "sequence"}])
+@pytest.mark.parametrize("space", ["tree", "panoramic"])
+def test_reevaluating_stored_episodes_matches_acting(default_world, space, kw):
+    data = DataDir(default_world[0])
+    vocab = Vocabulary.build(e.instruction for e in data.episodes("train"))
+    env = BatchEnv(data, "val_unseen", 4, EnvConfig(action_space=space), vocab=vocab, autoreset=False)
+    features = FeatureStore.open(data.root, "objects")
+    build = InputBuilder(env.world, features)
+    m = TreeTransformer(TreeTransformerConfig(**{**SMALL, **kw}), len(vocab), features.dim).eval()
+    obs = env.reset(seed=0)
+    tokens = torch.from_numpy(obs["instruction"]).long()
+    lang = m.encode_language(tokens, (tokens != 0).sum(1))
+    rng = np.random.default_rng(0)
+    steps, acted, valid = [], [], []
+    live = np.ones(4, dtype=bool)
+    for _ in range(8):
+        steps.append(obs)
+        with torch.no_grad():
+            acted.append(m.act(lang, None, build(obs)).logits)
+        valid.append(live.copy())
+        a = (rng.random(4) * obs["num_candidates"]).astype(np.int64)
+        a = np.where(live, a, obs["stop_index"])
+        obs, _, done, _ = env.step(a)
+        live &= ~done
+    stored = build(stack_observations(steps))
+    with torch.no_grad():
+        out = m.evaluate(lang, stored, torch.from_numpy(np.stack(valid, 1)))
+    for t, logits in enumerate(acted):
+        ok = torch.from_numpy(valid[t])
+        a, b = out.logits[:, t][ok], logits[ok]
+        assert torch.equal(torch.isinf(a), torch.isinf(b))
+        assert torch.allclose(a[torch.isfinite(a)], b[torch.isfinite(b)], atol=1e-5)
