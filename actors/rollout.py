@@ -1,0 +1,173 @@
+"""RolloutWorker: B envs and a copy of the policy; produces episode records (ids only).
+
+A plain class (DESIGN principle 2): local mode calls it directly, cluster mode wraps it with ``ray.remote``.
+One policy forward per env step serves the whole batch; the instruction of each slot is encoded once, when
+its episode starts, and kept in a fixed-width cache.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from vlndist.data import DataDir
+from vlndist.data.features import FeatureStore
+from vlndist.env.batch import BatchEnv
+from vlndist.env.config import EnvConfig
+from vlndist.models import InputBuilder, Language, build_policy
+
+MODES = ("sample", "greedy", "teacher", "dagger")
+
+
+@dataclass
+class Episode:
+    """One finished episode as the worker saw it (ids only): the learner re-simulates it."""
+
+    episode: int
+    instr_id: str
+    viewpoints: np.ndarray  # local viewpoint index at each decision (T,)
+    actions: np.ndarray  # (T,) action indices
+    behaviour_logp: np.ndarray  # (T,) log-probability of each action under the acting policy
+    rewards: np.ndarray  # (T,)
+    oracle_actions: np.ndarray  # (T,) teacher or DAgger label at each decision
+    policy_version: int
+    metrics: dict = field(default_factory=dict)
+    trajectory: list = field(default_factory=list)
+
+
+def merge_rows(old, new, rows: torch.Tensor):
+    """Recurrent state ``old`` with the batch rows in ``rows`` (bool) taken from ``new`` (nested tensors)."""
+    if old is None or new is None:
+        return new
+    if isinstance(old, torch.Tensor):
+        m = rows.view(-1, *([1] * (old.dim() - 1)))
+        return torch.where(m, new, old)
+    if isinstance(old, (tuple, list)):
+        return type(old)(merge_rows(o, n, rows) for o, n in zip(old, new))
+    if isinstance(old, dict):
+        return {k: merge_rows(old[k], new[k], rows) for k in old}
+    raise TypeError(f"cannot merge recurrent state of type {type(old).__name__}")
+
+
+class RolloutWorker:
+    def __init__(self, data_dir, split: str, batch_size: int, env_config: EnvConfig, model: str, model_config: dict,
+                 vocab, feature_options: dict | None = None, seed: int = 0, worker_id: int = 0):
+        self.data = DataDir(data_dir)
+        self.vocab = vocab
+        self.env = BatchEnv(self.data, split, batch_size, env_config.replace(seed=seed), vocab=vocab)
+        self.features = FeatureStore.open(self.data.root, "objects", **(feature_options or {}))
+        self.inputs = InputBuilder(self.env.world, self.features)
+        self.policy = build_policy(model, model_config, len(vocab), self.features.dim).eval()
+        self.version = -1
+        self.rng = np.random.default_rng([seed, worker_id])
+        self.torch_rng = torch.Generator().manual_seed(int(self.rng.integers(2**62)))
+        self.worker_id = worker_id
+        self.obs = None
+        # the language cache is as wide as the split's longest instruction (not the vocabulary's cap)
+        self.width = max(1, int((self.env.ep_tokens != 0).sum(axis=1).max()))
+        self.steps_done = 0
+        self.episodes_done = 0
+
+    def set_weights(self, state_dict: dict, version: int) -> None:
+        self.policy.load_state_dict(state_dict)
+        self.version = version
+
+    # --- language and state per slot ------------------------------------------------------------------
+    def _encode(self, slots: np.ndarray) -> None:
+        if self.teacher_only:
+            self._stale = True  # re-encoded on the next run that uses the policy
+            return
+        tokens = torch.from_numpy(self.env.ep_tokens[self.env.ep[slots], : self.width]).long()
+        with torch.no_grad():
+            lang = self.policy.encode_language(tokens, (tokens != 0).sum(1).clamp(min=1))
+        pad = self.width - lang.tokens.shape[1]
+        toks = torch.nn.functional.pad(lang.tokens, (0, 0, 0, pad))
+        mask = torch.nn.functional.pad(lang.mask, (0, pad))
+        if self.lang is None:
+            self.lang = Language(toks, mask, lang.summary, dict(lang.extra))
+        else:
+            idx = torch.from_numpy(slots)
+            self.lang.tokens[idx], self.lang.mask[idx], self.lang.summary[idx] = toks, mask, lang.summary
+            for k, v in lang.extra.items():
+                self.lang.extra[k][idx] = v
+        init = self.policy.initial_state(self.lang)
+        rows = torch.zeros(self.env.B, dtype=torch.bool)
+        rows[torch.from_numpy(slots)] = True
+        self.state = init if self.state is None else merge_rows(self.state, init, rows)
+
+    def reset(self, seed: int | None = None) -> None:
+        self.obs = self.env.reset(seed=seed)
+        self.lang, self.state, self.teacher_only, self._stale = None, None, False, False
+        self._encode(np.arange(self.env.B))
+        self._open = [self._new_buffer(b) for b in range(self.env.B)]
+
+    def _new_buffer(self, slot: int) -> dict:
+        return {"episode": int(self.env.ep[slot]), "vp": [], "a": [], "logp": [], "r": [], "oracle": []}
+
+    # --- acting ---------------------------------------------------------------------------------------
+    def run(self, min_episodes: int, mode: str = "sample", beta: float = 0.0) -> list[Episode]:
+        """Step the batch until at least ``min_episodes`` episodes have finished; returns them.
+        ``sample``: actions drawn from the policy; ``greedy``: its argmax; ``teacher``: the teacher's
+        actions (for behaviour cloning); ``dagger``: the teacher's action with probability ``beta``, else
+        the policy's sample, labelled by the DAgger oracle."""
+        if mode not in MODES:
+            raise ValueError(f"unknown rollout mode {mode!r}; expected one of {', '.join(MODES)}")
+        if self.obs is None:
+            self.reset()
+        env, out = self.env, []
+        self.teacher_only = mode == "teacher"
+        if not self.teacher_only and self._stale:
+            self._stale = False
+            self._encode(np.arange(env.B))
+        while len(out) < min_episodes:
+            obs = self.obs
+            if mode == "teacher":  # behaviour cloning data needs no policy forward
+                logp = torch.zeros(env.B, env.C)
+            else:
+                x = self.inputs(obs)
+                with torch.no_grad():
+                    step = self.policy.act(self.lang, self.state, x)
+                self.state = step.state
+                logp = torch.log_softmax(step.logits, dim=-1)
+            if mode == "greedy":
+                policy_a = logp.argmax(-1).numpy()
+            elif mode != "teacher":
+                policy_a = torch.multinomial(logp.exp(), 1, generator=self.torch_rng).squeeze(-1).numpy()
+            if mode == "teacher":
+                oracle = env.teacher_actions()
+                act = oracle
+            elif mode == "dagger":
+                oracle = env.dagger_actions()
+                act = np.where(self.rng.random(env.B) < beta, env.teacher_actions(), policy_a)
+            else:
+                oracle = env.teacher_actions()
+                act = policy_a
+            act = act.astype(np.int64)
+            chosen_logp = logp.gather(1, torch.from_numpy(act)[:, None]).squeeze(1).numpy()
+            vps = env.world.vp_local[obs["viewpoint"]]
+            obs, reward, done, finished = env.step(act)
+            for b in range(env.B):
+                buf = self._open[b]
+                buf["vp"].append(int(vps[b]))
+                buf["a"].append(int(act[b]))
+                buf["logp"].append(float(chosen_logp[b]))
+                buf["r"].append(float(reward[b]))
+                buf["oracle"].append(int(oracle[b]))
+            if len(finished):
+                recs = finished.records()
+                for rec in recs:
+                    b = rec["slot"]
+                    buf = self._open[b]
+                    out.append(Episode(
+                        episode=buf["episode"], instr_id=rec["instr_id"], viewpoints=np.array(buf["vp"], np.int16),
+                        actions=np.array(buf["a"], np.uint8), behaviour_logp=np.array(buf["logp"], np.float32),
+                        rewards=np.array(buf["r"], np.float32), oracle_actions=np.array(buf["oracle"], np.uint8),
+                        policy_version=self.version, metrics=rec["metrics"], trajectory=rec["trajectory"]))
+                    self._open[b] = self._new_buffer(b)
+                self._encode(finished.slots)
+            self.obs = obs
+            self.steps_done += env.B
+        self.episodes_done += len(out)
+        return out

@@ -1,0 +1,88 @@
+"""Learner: trains the policy on stored episodes (ids), re-simulated into model inputs.
+
+A plain class (DESIGN principle 2). ``update(episodes, algo)`` rebuilds the observations of the episodes
+with a :class:`Resimulator`, re-evaluates every step with gradients (``Policy.evaluate``) and applies one
+optimiser step of the named algorithm's loss (:mod:`vlndist.algos`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from vlndist import algos
+from vlndist.data import DataDir
+from vlndist.data.features import FeatureStore
+from vlndist.env.batch import BatchEnv
+from vlndist.env.config import EnvConfig
+from vlndist.env.resim import Resimulator
+from vlndist.models import InputBuilder, Policy
+
+ALGOS = ("bc", "dagger", "reinforce")
+
+
+class Learner:
+    def __init__(self, policy: Policy, data: DataDir, split: str, env_config: EnvConfig, vocab,
+                 features: FeatureStore, batch_episodes: int, lr: float = 1e-4, grad_clip: float = 2.0,
+                 reinforce: "algos.REINFORCEConfig | None" = None, elbo_weight: float = 0.0):
+        self.policy = policy
+        env = BatchEnv(data, split, batch_episodes, env_config, vocab=vocab, autoreset=False)
+        self.env = env
+        self.resim = Resimulator(env)
+        self.inputs = InputBuilder(env.world, features)
+        self.optimizer = torch.optim.AdamW(policy.parameters(), lr=lr, weight_decay=0.0)
+        self.grad_clip = grad_clip
+        self.reinforce = reinforce or algos.REINFORCEConfig()
+        self.elbo_weight = elbo_weight
+        self.version = 0
+        self.updates = 0
+
+    def _forward(self, episodes):
+        ids = [e.episode for e in episodes]
+        obs, valid = self.resim.observations(ids, [e.actions for e in episodes], [e.viewpoints for e in episodes])
+        x = self.inputs(obs)
+        tokens = torch.from_numpy(self.env.ep_tokens[np.asarray(ids)]).long()
+        tokens = tokens[:, : max(1, int((tokens != 0).sum(1).max()))]
+        lang = self.policy.encode_language(tokens, (tokens != 0).sum(1).clamp(min=1))
+        valid_t = torch.from_numpy(valid)
+        out = self.policy.evaluate(lang, x, valid_t)
+        return out, x, valid_t
+
+    @staticmethod
+    def _pad(episodes, field: str, T: int, dtype) -> torch.Tensor:
+        out = np.zeros((len(episodes), T), dtype=dtype)
+        for i, e in enumerate(episodes):
+            v = getattr(e, field)
+            out[i, : len(v)] = v
+        return torch.from_numpy(out)
+
+    def update(self, episodes: list, algo: str) -> dict:
+        """One optimiser step on these episodes with the named algorithm; returns the named losses."""
+        if algo not in ALGOS:
+            raise ValueError(f"unknown algorithm {algo!r}; expected one of {', '.join(ALGOS)}")
+        self.policy.train()
+        out, x, valid = self._forward(episodes)
+        T = valid.shape[1]
+        mask = x.cand_mask
+        if algo in ("bc", "dagger"):
+            labels = self._pad(episodes, "oracle_actions", T, np.int64)
+            losses = algos.bc_loss(out.logits, mask, labels, valid, algos.BCConfig())
+        else:
+            actions = self._pad(episodes, "actions", T, np.int64)
+            rewards = self._pad(episodes, "rewards", T, np.float32)
+            behaviour = self._pad(episodes, "behaviour_logp", T, np.float32)
+            losses = algos.reinforce_loss(out.logits, mask, out.value, actions, rewards, valid, self.reinforce,
+                                          behaviour_logp=behaviour)
+        loss = losses["loss"]
+        stats = {f"{algo}/{k}": float(v) for k, v in losses.items()}
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        stats["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.grad_clip))
+        self.optimizer.step()
+        self.updates += 1
+        self.version += 1
+        self.policy.eval()
+        return stats
+
+    def weights(self) -> dict:
+        return {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
