@@ -1,0 +1,29 @@
+"""Training losses, one short module per algorithm (CleanRL style: the math top to bottom, the
+hyper-parameters in one frozen, validated dataclass each). All take the per-step tensors of
+:meth:`vlndist.models.core.Policy.evaluate` (logits / q1 / q2 (B, T, C), values (B, T)) with ``mask``
+(B, T, C) and ``valid`` (B, T), and return a dict of named scalars whose ``"loss"`` is the total
+(the ELBO term, an auxiliary, returns its scalar directly).
+
+- :mod:`.bc`: behaviour cloning (AVAST Algorithm 1 / Eq. 12);
+- :mod:`.dagger`: DAgger (Ross et al. 2011): the beta schedule, the mixture policy, the oracle CE;
+- :mod:`.reinforce`: REINFORCE with a baseline, entropy bonus and truncated importance ratios;
+- :mod:`.sac_discrete`: SAC-discrete over masked candidates, with target networks and demonstrations;
+- :mod:`.elbo`: the AVAST ELBO (Eq. 16) as an auxiliary loss;
+- :mod:`.common`: :func:`masked_log_softmax` and the other masked helpers they share.
+"""
+
+from .bc import BCConfig, bc_loss, cross_entropy
+from .common import gather_actions, masked_entropy, masked_log_softmax, masked_mean, masked_softmax
+from .dagger import DAggerConfig, beta_at, dagger_loss, mix_actions
+from .elbo import ELBOConfig, elbo_loss
+from .reinforce import REINFORCEConfig, discounted_returns, reinforce_loss, truncated_ratios
+from .sac_discrete import (SACDiscreteConfig, init_log_alpha, sac_discrete_loss, soft_state_value, soft_update,
+                           target_entropy, td_targets)
+
+__all__ = [
+    "BCConfig", "DAggerConfig", "ELBOConfig", "REINFORCEConfig", "SACDiscreteConfig",
+    "bc_loss", "beta_at", "cross_entropy", "dagger_loss", "discounted_returns", "elbo_loss", "gather_actions",
+    "init_log_alpha", "masked_entropy", "masked_log_softmax", "masked_mean", "masked_softmax", "mix_actions",
+    "reinforce_loss", "sac_discrete_loss", "soft_state_value", "soft_update", "target_entropy", "td_targets",
+    "truncated_ratios",
+]
