@@ -17,24 +17,23 @@ from vlndist.data.features import FeatureStore
 from vlndist.env.batch import BatchEnv
 from vlndist.env.config import EnvConfig
 from vlndist.models import InputBuilder, Language, build_policy
+from vlndist.replay import EpisodeRecord
 
 MODES = ("sample", "greedy", "teacher", "dagger")
 
 
 @dataclass
 class Episode:
-    """One finished episode as the worker saw it (ids only): the learner re-simulates it."""
+    """One finished episode: its replay record (ids only, what the learner re-simulates), and what the
+    env measured (metrics, the walked trajectory as viewpoint ids)."""
 
-    episode: int
-    instr_id: str
-    viewpoints: np.ndarray  # local viewpoint index at each decision (T,)
-    actions: np.ndarray  # (T,) action indices
-    behaviour_logp: np.ndarray  # (T,) log-probability of each action under the acting policy
-    rewards: np.ndarray  # (T,)
-    oracle_actions: np.ndarray  # (T,) teacher or DAgger label at each decision
-    policy_version: int
+    record: EpisodeRecord
     metrics: dict = field(default_factory=dict)
     trajectory: list = field(default_factory=list)
+
+    @property
+    def instr_id(self) -> str:
+        return self.record.instr_id
 
 
 def merge_rows(old, new, rows: torch.Tensor):
@@ -157,14 +156,16 @@ class RolloutWorker:
                 buf["oracle"].append(int(oracle[b]))
             if len(finished):
                 recs = finished.records()
-                for rec in recs:
+                for rec, walk, n in zip(recs, finished.walks, finished.lengths):
                     b = rec["slot"]
                     buf = self._open[b]
-                    out.append(Episode(
-                        episode=buf["episode"], instr_id=rec["instr_id"], viewpoints=np.array(buf["vp"], np.int16),
-                        actions=np.array(buf["a"], np.uint8), behaviour_logp=np.array(buf["logp"], np.float32),
-                        rewards=np.array(buf["r"], np.float32), oracle_actions=np.array(buf["oracle"], np.uint8),
-                        policy_version=self.version, metrics=rec["metrics"], trajectory=rec["trajectory"]))
+                    final = int(env.world.vp_local[walk[n - 1]])
+                    record = EpisodeRecord(
+                        episode=buf["episode"], instr_id=rec["instr_id"],
+                        viewpoints=np.array(buf["vp"] + [final], np.int16), actions=np.array(buf["a"], np.uint8),
+                        behaviour_logp=np.array(buf["logp"], np.float32), rewards=np.array(buf["r"], np.float32),
+                        oracle_actions=np.array(buf["oracle"], np.uint8), policy_version=self.version)
+                    out.append(Episode(record, rec["metrics"], rec["trajectory"]))
                     self._open[b] = self._new_buffer(b)
                 self._encode(finished.slots)
             self.obs = obs

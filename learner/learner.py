@@ -15,8 +15,8 @@ from vlndist.data import DataDir
 from vlndist.data.features import FeatureStore
 from vlndist.env.batch import BatchEnv
 from vlndist.env.config import EnvConfig
-from vlndist.env.resim import Resimulator
 from vlndist.models import InputBuilder, Policy
+from vlndist.replay import EpisodeRecord, resimulate
 
 ALGOS = ("bc", "dagger", "reinforce")
 
@@ -28,7 +28,6 @@ class Learner:
         self.policy = policy
         env = BatchEnv(data, split, batch_episodes, env_config, vocab=vocab, autoreset=False)
         self.env = env
-        self.resim = Resimulator(env)
         self.inputs = InputBuilder(env.world, features)
         self.optimizer = torch.optim.AdamW(policy.parameters(), lr=lr, weight_decay=0.0)
         self.grad_clip = grad_clip
@@ -37,9 +36,12 @@ class Learner:
         self.version = 0
         self.updates = 0
 
-    def _forward(self, episodes):
-        ids = [e.episode for e in episodes]
-        obs, valid = self.resim.observations(ids, [e.actions for e in episodes], [e.viewpoints for e in episodes])
+    def _forward(self, records: list[EpisodeRecord]):
+        ids = [r.episode for r in records]
+        steps, valid = resimulate(self.env, records)
+        n = len(records)
+        obs = {k: np.stack([o[k][:n] for o in steps], axis=1) for k in steps[0]}
+        valid = np.ascontiguousarray(valid.T)
         x = self.inputs(obs)
         tokens = torch.from_numpy(self.env.ep_tokens[np.asarray(ids)]).long()
         tokens = tokens[:, : max(1, int((tokens != 0).sum(1).max()))]
@@ -56,7 +58,7 @@ class Learner:
             out[i, : len(v)] = v
         return torch.from_numpy(out)
 
-    def update(self, episodes: list, algo: str) -> dict:
+    def update(self, episodes: list[EpisodeRecord], algo: str) -> dict:
         """One optimiser step on these episodes with the named algorithm; returns the named losses."""
         if algo not in ALGOS:
             raise ValueError(f"unknown algorithm {algo!r}; expected one of {', '.join(ALGOS)}")

@@ -16,6 +16,12 @@ feed-forward. In the visual stream (section "Tree-Transformer"):
 - "we fuse the language representation (the CLS token) with each candidate view feature, and use a simple
   two-layer fully-connected network to predict a scalar score".
 
+Per step, the language stream is updated either for every token (``language_update="all"``, LXMERT
+exactly) or only for the CLS token (``"cls"``, the default): CLS still cross-attends to the visual stream
+and self-attends over the cached instruction tokens, and it is the only language output the policy reads,
+so the other tokens' per-step updates only matter through the next layer's visual cross-attention. This
+halves the cost of a decision on CPU; the ablation is a flag.
+
 Flags reproduce Table 2's ablations: ``depth_embedding`` (off: position embeddings by node creation order),
 ``tree_attention`` (off: dense attention over the same tokens); both off is the paper's "w/o both".
 ``history="sequence"`` is Table 2's "Baseline": every step appended in time order (backtracks included)
@@ -50,6 +56,7 @@ class TreeTransformerConfig:
     depth_embedding: bool = True
     tree_attention: bool = True
     history: str = "tree"
+    language_update: str = "cls"
 
     def __post_init__(self):
         for name in ("hidden", "heads", "ffn", "max_depth", "max_positions", "max_words"):
@@ -59,6 +66,8 @@ class TreeTransformerConfig:
             raise ValueError(f"TreeTransformerConfig.hidden ({self.hidden}) must be divisible by heads ({self.heads})")
         if self.history not in ("tree", "sequence"):
             raise ValueError(f"TreeTransformerConfig.history must be 'tree' or 'sequence', got {self.history!r}")
+        if self.language_update not in ("cls", "all"):
+            raise ValueError(f"TreeTransformerConfig.language_update must be 'cls' or 'all', got {self.language_update!r}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"TreeTransformerConfig.dropout must be in [0, 1), got {self.dropout!r}")
 
@@ -130,12 +139,13 @@ class _Block(nn.Module):
         self.norms = nn.ModuleList(nn.LayerNorm(h) for _ in range(3 if cross else 2))
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x, self_mask, ctx=None, ctx_mask=None):
+    def forward(self, x, self_mask, ctx=None, ctx_mask=None, self_ctx=None):
         i = 0
         if self.cross is not None:
             x = self.norms[i](x + self.drop(self.cross(x, ctx, ctx_mask)))
             i += 1
-        x = self.norms[i](x + self.drop(self.self_attn(x, x, self_mask)))
+        sc = x if self_ctx is None else torch.cat([x, self_ctx], dim=1)
+        x = self.norms[i](x + self.drop(self.self_attn(x, sc, self_mask)))
         return self.norms[i + 1](x + self.drop(self.ff(x)))
 
 
@@ -221,13 +231,22 @@ class TreeTransformer(Policy):
         vis, vis_allowed, vis_exist, first = self._visual_tokens(inputs)
         txt, txt_mask = language.tokens, language.mask
         Lt, M = txt.shape[1], vis.shape[1]
-        eye_t = torch.eye(Lt, dtype=torch.bool, device=txt.device)
-        txt_self = (txt_mask[:, None, :] | eye_t).expand(-1, Lt, Lt)
         to_txt = txt_mask[:, None, :].expand(-1, M, Lt)
-        to_vis = vis_exist[:, None, :].expand(-1, Lt, M)
-        for vl, tl in zip(self.vis_layers, self.txt_layers):
-            vis, txt = vl(vis, vis_allowed, txt, to_txt), tl(txt, txt_self, vis, to_vis)
-        cls = txt[:, 0]
+        if self.config.language_update == "all":
+            eye_t = torch.eye(Lt, dtype=torch.bool, device=txt.device)
+            txt_self = (txt_mask[:, None, :] | eye_t).expand(-1, Lt, Lt)
+            to_vis = vis_exist[:, None, :].expand(-1, Lt, M)
+            for vl, tl in zip(self.vis_layers, self.txt_layers):
+                vis, txt = vl(vis, vis_allowed, txt, to_txt), tl(txt, txt_self, vis, to_vis)
+            cls = txt[:, 0]
+        else:
+            rest, cls_tok = txt[:, 1:], txt[:, :1]
+            cls_self = torch.cat([torch.ones_like(txt_mask[:, :1]), txt_mask[:, 1:]], dim=1)[:, None, :]
+            for vl, tl in zip(self.vis_layers, self.txt_layers):
+                now = torch.cat([cls_tok, rest], dim=1)
+                vis, cls_tok = (vl(vis, vis_allowed, now, to_txt),
+                                tl(cls_tok, cls_self, vis, vis_exist[:, None, :], self_ctx=rest))
+            cls = cls_tok[:, 0]
         cand = vis[:, first:]
         fused = cls[:, None, :] * cand
         logits = masked_logits(self.score(fused).squeeze(-1), inputs.cand_mask)

@@ -1,0 +1,114 @@
+"""Decisions per second of each policy at its default size, beside the env's steps per second.
+
+    python benchmarks/policy_speed.py [--threads 2] [--seconds 2]
+
+For every model: parameter count; decisions/s of one acting step (language cached, inputs built beforehand)
+at B = 1 and 64; the env's steps/s at the same B and action space (so the env's share of a rollout step
+shows); the model's FLOPs per decision (counted by torch.utils.flop_counter on one step) times decisions/s,
+as a fraction of a plain fp32 matmul's FLOP/s measured in the same run. Observations come from the default
+synthetic world (generated into a temporary directory) with the ``objects`` features.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from vlndist.data import DataDir  # noqa: E402
+from vlndist.data.features import FeatureStore  # noqa: E402
+from vlndist.data.synth import generate_world  # noqa: E402
+from vlndist.data.tokenizer import Vocabulary  # noqa: E402
+from vlndist.env.batch import BatchEnv  # noqa: E402
+from vlndist.env.config import EnvConfig  # noqa: E402
+from vlndist.models import InputBuilder, build_policy  # noqa: E402
+
+VARIANTS = [  # (label, model, config, action space)
+    ("Tree-Transformer", "tree_transformer", {}, "tree"),
+    ("sequential baseline", "tree_transformer", {"history": "sequence"}, "panoramic"),
+    ("AVAST (VRNN)", "avast", {"tracker": "avast"}, "panoramic"),
+    ("AST (LSTM)", "avast", {"tracker": "ast"}, "panoramic"),
+]
+
+
+def timed(fn, seconds: float) -> float:
+    """Seconds per call: the best of several timed batches (the machine is shared)."""
+    fn()
+    best = float("inf")
+    deadline = time.perf_counter() + seconds
+    while time.perf_counter() < deadline:
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds / 5:
+            fn()
+            n += 1
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best
+
+
+def matmul_flops(seconds: float, n: int = 1024) -> float:
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    return 2 * n ** 3 / timed(lambda: a @ b, seconds)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--seconds", type=float, default=2.0)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        generate_world(Path(tmp) / "w", seed=0)
+        data = DataDir(Path(tmp) / "w")
+        vocab = Vocabulary.build(e.instruction for e in data.episodes("train"))
+        features = FeatureStore.open(data.root, "objects")
+        peak = matmul_flops(args.seconds)
+        print(f"torch {torch.__version__}, {args.threads} threads; fp32 1024^3 matmul: {peak / 1e9:.1f} GFLOP/s\n")
+        rows = []
+        for label, name, cfg, space in VARIANTS:
+            policy = build_policy(name, cfg, len(vocab), features.dim).eval()
+            params = sum(p.numel() for p in policy.parameters())
+            for B in (1, 64):
+                env = BatchEnv(data, "val_unseen", B, EnvConfig(action_space=space), vocab=vocab)
+                obs = env.reset(seed=0)
+                rng = np.random.default_rng(0)
+                for _ in range(3):  # a few steps in, so trees have branches
+                    obs, *_ = env.step((rng.random(B) * obs["num_candidates"]).astype(np.int64))
+                build = InputBuilder(env.world, features)
+                x = build(obs)
+                tokens = torch.from_numpy(obs["instruction"]).long()
+                with torch.no_grad():
+                    lang = policy.encode_language(tokens, (tokens != 0).sum(1))
+                    state = policy.initial_state(lang)
+                    per_call = timed(lambda: policy.act(lang, state, x), args.seconds)
+                    with FlopCounterMode(display=False) as fc:
+                        policy.act(lang, state, x)
+                build_s = timed(lambda: build(obs), args.seconds / 2)
+                u = rng.random((4096, B))
+                k = [0]
+
+                def env_step():
+                    env.step((u[k[0] % 4096] * env.obs["num_candidates"]).astype(np.int64))
+                    k[0] += 1
+
+                env_s = timed(env_step, args.seconds / 2)
+                flops = fc.get_total_flops() / B
+                dps = B / per_call
+                rows.append((label, space, B, params, dps, B / build_s, B / env_s, flops, flops * dps / peak))
+        print("| model | space | B | parameters | decisions/s | input build/s | env steps/s | MFLOP/decision | of matmul FLOP/s |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for label, space, B, params, dps, bps, eps, flops, frac in rows:
+            print(f"| {label} | {space} | {B} | {params:,} | {dps:,.0f} | {bps:,.0f} | {eps:,.0f} | "
+                  f"{flops / 1e6:.1f} | {frac:.1%} |")
+
+
+if __name__ == "__main__":
+    main()

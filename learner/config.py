@@ -1,0 +1,140 @@
+"""Experiment configs: YAML files in configs/, overridden with ``--set key=value`` (dotted keys).
+
+Unknown keys and bad values are errors that name them. Paths may use ``${VAR}`` / ``${VAR:-default}``
+(environment variables), resolved when the config is loaded.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import re
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import yaml
+
+from vlndist.env.config import EnvConfig
+
+ALGOS = ("bc", "dagger", "reinforce")
+_VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
+
+
+@dataclass
+class Phase:
+    """One stretch of training with one algorithm: ``updates`` optimiser steps."""
+
+    algo: str
+    updates: int
+    beta0: float = 1.0  # DAgger: probability of the teacher's action at the first update
+    beta_min: float = 0.0
+
+    def __post_init__(self):
+        if self.algo not in ALGOS:
+            raise ValueError(f"phase algo={self.algo!r} is invalid: expected one of {', '.join(ALGOS)}")
+        if not isinstance(self.updates, int) or self.updates < 0:
+            raise ValueError(f"phase updates={self.updates!r} is invalid: expected an int >= 0")
+
+
+@dataclass
+class TrainConfig:
+    name: str = "run"
+    data: str = "synthetic"  # a data directory, or "synthetic" (generated under VLNDIST_CACHE)
+    synthetic_seed: int = 0
+    train_split: str = "train"
+    select_split: str = "val_seen"
+    eval_splits: list = field(default_factory=lambda: ["val_seen", "val_unseen"])
+    env: dict = field(default_factory=dict)
+    model: str = "tree_transformer"
+    model_config: dict = field(default_factory=dict)
+    feature_dim: int = 256
+    envs: int = 32
+    batch_episodes: int = 32
+    lr: float = 3e-4
+    grad_clip: float = 2.0
+    entropy: float = 0.01
+    gamma: float = 0.95
+    phases: list = field(default_factory=lambda: [{"algo": "bc", "updates": 200}])
+    eval_every: int = 100
+    eval_limit: int = 0  # 0: every instruction of the selection split
+    checkpoint_every: int = 100
+    time_budget_s: float = 0.0  # 0: no limit
+    seed: int = 0
+    torch_threads: int = 2
+
+    def __post_init__(self):
+        EnvConfig.from_kwargs(**self.env)  # validates the env options, naming a bad one
+        self.phases = [p if isinstance(p, Phase) else Phase(**p) for p in self.phases]
+        for name in ("envs", "batch_episodes", "eval_every", "checkpoint_every", "feature_dim", "torch_threads"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"config {name}={v!r} is invalid: expected an int >= 1")
+        if not (isinstance(self.lr, (int, float)) and self.lr > 0):
+            raise ValueError(f"config lr={self.lr!r} is invalid: expected a positive number")
+
+    @property
+    def env_config(self) -> EnvConfig:
+        return EnvConfig.from_kwargs(**self.env)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["phases"] = [asdict(p) for p in self.phases]
+        return d
+
+
+def _expand(value):
+    if isinstance(value, str):
+        return _VAR.sub(lambda m: os.environ.get(m.group(1), m.group(2) or ""), value)
+    if isinstance(value, list):
+        return [_expand(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _expand(v) for k, v in value.items()}
+    return value
+
+
+def _parse_value(text: str):
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+
+
+def apply_overrides(raw: dict, overrides: list[str]) -> dict:
+    """``key=value`` overrides with dotted keys into nested dicts (``env.reward=distance``); the value is
+    parsed as YAML. An unknown top-level key is an error naming it."""
+    out = copy.deepcopy(raw)
+    known = {f.name for f in fields(TrainConfig)}
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"--set {item!r}: expected key=value")
+        key, value = item.split("=", 1)
+        parts = key.strip().split(".")
+        if parts[0] not in known:
+            raise ValueError(f"--set {key}: unknown config key {parts[0]!r}; known: {', '.join(sorted(known))}")
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"--set {key}: {p!r} is not a section")
+        node[parts[-1]] = _parse_value(value)
+    return out
+
+
+def load_config(path: str | Path, overrides: list[str] | None = None) -> TrainConfig:
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as e:
+        raise ValueError(f"{path}: cannot read the config: {e}") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: a config is a mapping of keys to values")
+    raw = _expand(apply_overrides(raw, overrides or []))
+    known = {f.name for f in fields(TrainConfig)}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise ValueError(f"{path}: unknown config key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    raw.setdefault("name", path.stem)
+    try:
+        return TrainConfig(**raw)
+    except TypeError as e:
+        raise ValueError(f"{path}: {e}") from None

@@ -1,0 +1,197 @@
+"""Local single-process training: the rollout worker, the learner and the evaluators as plain objects.
+
+``train(config, out)`` runs the config's phases (behaviour cloning with the teacher, DAgger, REINFORCE),
+evaluates greedily on the selection split every ``eval_every`` updates and keeps the best policy in
+``RUN/policy/``, checkpoints atomically to ``RUN/checkpoints/``, logs to MLflow (SQLite in ``RUN/mlflow``
+unless a tracking URI is given) and ends with the evaluation table of every configured split
+(``RUN/eval/<split>/metrics.json`` and ``results.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from actors.evaluator import evaluate_split
+from actors.rollout import RolloutWorker
+from vlndist import metrics
+from vlndist.algos import REINFORCEConfig
+from vlndist.algos.dagger import DAggerConfig
+from vlndist.data import DataDir
+from vlndist.data.features import FeatureStore
+from vlndist.data.paths import atomic_write_bytes, cache_dir
+from vlndist.data.tokenizer import Vocabulary
+from vlndist.evaluation import json_summary, write_results
+from vlndist.models import build_policy
+
+from .config import TrainConfig
+from .learner import Learner
+
+MODE = {"bc": "teacher", "dagger": "dagger", "reinforce": "sample"}
+
+
+def resolve_data(config: TrainConfig) -> Path:
+    """The config's data directory; ``synthetic`` is generated under the cache directory on first use."""
+    if config.data != "synthetic":
+        path = Path(config.data).expanduser().resolve()
+        if not (path / "connectivity").is_dir():
+            raise FileNotFoundError(f"data directory {path} (config key 'data') has no connectivity/ folder")
+        return path
+    from vlndist.data.synth import generate_world
+
+    path = cache_dir("worlds") / f"synthetic-seed{config.synthetic_seed}"
+    if not (path / "world.json").is_file():
+        generate_world(path, seed=config.synthetic_seed, overwrite=True)
+    return path
+
+
+def default_run_dir(config: TrainConfig) -> Path:
+    root = Path(os.environ.get("VLNDIST_RUNS") or "runs")
+    return (root / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
+
+
+class Tracker:
+    """MLflow run of a training (SQLite store in the run directory unless a URI is given)."""
+
+    def __init__(self, run_dir: Path, config: TrainConfig, uri: str | None):
+        import mlflow
+
+        self.mlflow = mlflow
+        uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{run_dir / 'mlflow' / 'mlflow.db'}"
+        (run_dir / "mlflow").mkdir(parents=True, exist_ok=True)
+        mlflow.set_tracking_uri(uri)
+        exp = mlflow.get_experiment_by_name(config.name)
+        exp_id = exp.experiment_id if exp else mlflow.create_experiment(
+            config.name, artifact_location=(run_dir / "mlflow" / "artifacts").as_uri())
+        self.run = mlflow.start_run(experiment_id=exp_id, run_name=run_dir.name)
+        flat = {}
+
+        def walk(prefix, value):
+            if isinstance(value, dict):
+                for k, v in value.items():
+                    walk(f"{prefix}{k}.", v)
+            else:
+                flat[prefix[:-1]] = str(value)[:500]
+        walk("", config.to_dict())
+        mlflow.log_params(flat)
+
+    def log(self, values: dict, step: int) -> None:
+        clean = {k: float(v) for k, v in values.items() if v is not None and np.isfinite(v)}
+        if clean:
+            self.mlflow.log_metrics(clean, step=step)
+
+    def artifact(self, path: Path, sub: str | None = None) -> None:
+        self.mlflow.log_artifact(str(path), sub)
+
+    def end(self, status: str = "FINISHED") -> None:
+        self.mlflow.end_run(status=status)
+
+
+def _eval_metrics(prefix: str, summary: dict) -> dict:
+    keys = metrics.STANDARD_KEYS + ("backtracks", "identified_ndtw", "delta_ndtw", "repeated_error_rate",
+                                    "get_back_rate", "back_to_previous_rate")
+    return {f"{prefix}/{k}": summary.get(k) for k in keys}
+
+
+def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None = None, quiet: bool = False) -> dict:
+    """Train as the config says; returns {split: summary} of the final evaluation."""
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+    torch.set_num_threads(config.torch_threads)
+    torch.manual_seed(config.seed)
+    run = Path(out).resolve() if out else default_run_dir(config)
+    run.mkdir(parents=True, exist_ok=True)
+    data_dir = resolve_data(config)
+    data = DataDir(data_dir)
+    env_config = config.env_config
+    cfg_dict = {**config.to_dict(), "data": str(data_dir)}
+    atomic_write_bytes(run / "config.yaml", __import__("yaml").safe_dump(cfg_dict, sort_keys=False).encode())
+    vocab = Vocabulary.build(e.instruction for e in data.episodes(config.train_split))
+    vocab.save(run / "vocab.json")
+    feature_options = {"dim": config.feature_dim}
+    features = FeatureStore.open(data_dir, "objects", **feature_options)
+    policy = build_policy(config.model, config.model_config, len(vocab), features.dim)
+    worker = RolloutWorker(data_dir, config.train_split, config.envs, env_config.replace(shuffle=True),
+                           config.model, config.model_config, vocab, feature_options, seed=config.seed)
+    learner = Learner(policy, data, config.train_split, env_config.replace(shuffle=True), vocab, features,
+                      config.batch_episodes, lr=config.lr, grad_clip=config.grad_clip,
+                      reinforce=REINFORCEConfig(gamma=config.gamma, ent_coef=config.entropy))
+    eval_config = env_config.replace(full_metrics=True, shuffle=False)
+    evaluators: dict[str, RolloutWorker] = {}
+
+    def evaluator(split: str) -> RolloutWorker:
+        if split not in evaluators:
+            evaluators[split] = RolloutWorker(data_dir, split, 64, eval_config, config.model, config.model_config,
+                                              vocab, feature_options, seed=config.seed + 1)
+        evaluators[split].set_weights(learner.weights(), learner.version)
+        return evaluators[split]
+
+    tracker = Tracker(run, config, tracking_uri)
+    say(f"run directory: {run}\ndata: {data_dir}  model: {config.model} "
+        f"({sum(p.numel() for p in policy.parameters()):,} parameters)  action space: {env_config.action_space}")
+    t0 = time.time()
+    best, best_sr, step = None, -1.0, 0
+    worker.set_weights(learner.weights(), learner.version)
+    try:
+        for phase in config.phases:
+            dagger = DAggerConfig(beta0=phase.beta0, beta_min=phase.beta_min, schedule="linear",
+                                  decay_iterations=max(1, phase.updates))
+            for u in range(phase.updates):
+                if config.time_budget_s and time.time() - t0 > config.time_budget_s:
+                    break
+                beta = dagger.beta_at(u) if phase.algo == "dagger" else 0.0
+                t_roll = time.time()
+                episodes = worker.run(config.batch_episodes, MODE[phase.algo], beta=beta)[: config.batch_episodes]
+                t_learn = time.time()
+                stats = learner.update([e.record for e in episodes], phase.algo)
+                worker.set_weights(learner.weights(), learner.version)
+                step += 1
+                if step % 10 == 0:
+                    stats.update({"rollout/steps_per_s": sum(e.record.steps for e in episodes) / max(1e-9, t_learn - t_roll),
+                                  "rollout/episodes": worker.episodes_done, "env/candidates_dropped": worker.env.dropped_candidates,
+                                  "train/sr": float(np.mean([e.metrics["sr"] for e in episodes]))})
+                    if phase.algo == "dagger":
+                        stats["train/beta"] = beta
+                    tracker.log(stats, step)
+                if step % config.eval_every == 0:
+                    summary, _ = evaluate_split(evaluator(config.select_split))
+                    tracker.log(_eval_metrics(f"eval/{config.select_split}", summary), step)
+                    say(f"[{time.time() - t0:6.0f}s] update {step:5d} {phase.algo:9s} "
+                        f"{config.select_split} SR {summary['sr']:.3f} SPL {summary['spl']:.3f} "
+                        f"nDTW {summary['ndtw']:.3f}")
+                    if summary["sr"] > best_sr:
+                        best_sr, best = summary["sr"], learner.weights()
+                        policy.save(run / "policy", vocab, {"feature_options": feature_options,
+                                                            "env": config.env, "update": step})
+        if best is None or step % config.eval_every:
+            summary, _ = evaluate_split(evaluator(config.select_split))
+            if summary["sr"] > best_sr:
+                best_sr, best = summary["sr"], learner.weights()
+                policy.save(run / "policy", vocab, {"feature_options": feature_options, "env": config.env,
+                                                    "update": step})
+        policy.load_state_dict(best)
+        results = {}
+        for split in config.eval_splits:
+            summary, trajectories = evaluate_split(evaluator(split))
+            results[split] = summary
+            d = run / "eval" / split
+            d.mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(d / "metrics.json", json_summary(summary).encode())
+            write_results(d / "results.json", trajectories)
+            tracker.log(_eval_metrics(f"eval/{split}", summary), step)
+            tracker.artifact(d / "metrics.json", f"eval/{split}")
+        tracker.artifact(run / "config.yaml")
+        tracker.artifact(run / "vocab.json")
+        rows = [(split, s) for split, s in results.items()]
+        say(f"\n== {config.name}: best policy (selected on {config.select_split}), {step} updates, "
+            f"{time.time() - t0:.0f} s")
+        say(metrics.format_rows(rows))
+        tracker.end("FINISHED")
+        return results
+    except BaseException:
+        tracker.end("FAILED")
+        raise

@@ -1,0 +1,433 @@
+"""AST / AVAST: the attentive (variational) state tracker and its navigator.
+
+Paper: ``../shared/papers/avast-variational-state-tracker.txt``, section 4 (equation numbers below refer
+to it). One step of :meth:`AVAST.act`:
+
+1. Eq. 2, vision: cross-attention over the 36 views ``v_i = [feature_i; orientation_i]`` (orientation:
+   ``(sin h, cos h, sin e, cos e)`` of the view relative to the agent, tiled 32 times) with the previous
+   trajectory information ``h_{t-1}`` as the query: ``e^v = softmax(q_v K_v^T) V``.
+2. Eq. 3, pose: ``e^p = f_p(p_t)``, ``p_t`` the agent's absolute heading / elevation tiled to 128 values.
+3. The tracker (``config.tracker``):
+
+   - ``"ast"`` (Eq. 7, 13): an LSTM ``h_t = g_tau([e^v; e^p], h_{t-1})`` and ``s^tau_t = h_t``;
+   - ``"avast"`` (Eqs. 8-11, a VRNN after Chung et al. 2015): prior ``p(s | h_{t-1})`` (Eq. 9), posterior
+     ``q(s | [e^v; e^p], h_{t-1})`` (Eq. 10), both diagonal Gaussians; ``s^tau_t`` is drawn from the
+     posterior by reparameterisation (training) or is its mean (``eval()``); the aggregation LSTM reads
+     ``[e^v; e^p; s^tau_t]`` (Eq. 8); the likelihood ``p(v_{t, i_hat} | s^tau_t, h_{t-1})`` (Eq. 11) is a
+     diagonal Gaussian over the *intention view* (feature + orientation of the view the agent moves
+     toward).
+
+4. Eq. 4, attentive summarisation: ``s^u_t = softmax(q_u K_u^T) V_u`` over the instruction with ``h_t``
+   as the query (``K_u``, ``V_u`` are computed once per episode in :meth:`AVAST.encode_language`).
+5. The policy ``pi(a | [s^u_t; s^tau_t])`` (Eqs. 12, 14): a bilinear score between the belief state and
+   each candidate's embedding (its view feature + tiled orientation; STOP has a learned embedding), a
+   value head on the belief state, and twin Q heads (SAC-discrete) on ``[belief state; candidate]``.
+
+**Keyed noise.** The posterior sample's noise is a pure function of ``inputs.key = (episode, step)``,
+``config.noise_seed`` and the latent index (a splitmix64 hash of the key, then Box-Muller: see
+:func:`keyed_normal`). Re-evaluating a stored episode on the learner therefore redraws exactly the noise
+the rollout worker used, on any device, with no generator state to ship; ``evaluate`` equals acting step
+by step. Keys should be unique per decision (episode ids unique across rollout workers), or two
+decisions share their noise. Dropout (``dropout``, ``feature_dropout``; 0 by default) uses torch's
+global generator and is *not* reproduced on re-evaluation.
+
+**The ELBO (Eq. 16) and the taken action.** The likelihood target, the intention view, depends on the
+action, which is not known when acting. Design: ``act`` evaluates the likelihood of *every* candidate's
+view under the one decoded Gaussian (it depends on ``s^tau_t`` and ``h_{t-1}`` only, as in Eq. 11) and puts
+it in ``aux``; the learner picks the taken action's entry. ``aux`` holds, per step:
+
+- ``kl`` (B,): ``KL(q(s_t | ...) || p(s_t | h_{t-1}))``, in nats;
+- ``recon_logp`` (B, C): ``ln p(v_c | s^tau_t, h_{t-1})`` of candidate ``c``'s view (0 where it has none);
+- ``recon_mask`` (B, C) bool: candidates that have an intention view (valid moves; not STOP, not pads).
+  A STOP moves toward no view, so a step that stops contributes only its KL term.
+
+All three are zeros for ``ast``. :meth:`AVAST.elbo_terms` / :meth:`AVAST.elbo_loss` turn an
+:meth:`~vlndist.models.core.Policy.evaluate` output plus the taken actions into the ELBO, and
+:meth:`AVAST.elbo` does both from scratch.
+
+Choices the paper leaves open: Eqs. 2 and 4 are scaled by ``1 / sqrt(attn_dim)`` (Vaswani et al.);
+``h_0 = tanh(g_tau0(h_L^u))`` and ``c_0 = c_L^u`` (the text under Eq. 6 also says both come from the
+encoder); the Gaussians' log-variances are squashed into (-6, 6) for stability; the posterior / prior /
+decoder are one-hidden-layer MLPs.
+
+The paper prints the KL of Eq. 16 as ``D_KL(p(s_t | o_<t, s_<t) || q(s_t | o_<=t, s_<t))`` (prior first).
+The ELBO's KL term is the other way round, ``KL(q || p)`` (posterior first), as in Chung et al. (2015);
+that is what :func:`gaussian_kl` is called with here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
+
+from .core import Language, Policy, StepOutput, masked_logits
+from .inputs import StepInputs
+
+TRACKERS = ("ast", "avast")
+ANGLE_VALUES = 4  # sin h, cos h, sin e, cos e
+LOGVAR_BOUND = 6.0  # log-variances are squashed into (-6, 6): std in (0.05, 20)
+_SEED_MAX = 2**32 - 1
+
+
+@dataclass(frozen=True)
+class AVASTConfig:
+    """Hyper-parameters of :class:`AVAST` (defaults: small enough to train on a CPU).
+
+    ``tracker``: ``"avast"`` (VRNN, Eqs. 8-11) or ``"ast"`` (LSTM, Eq. 7). ``word_dim``: word embedding;
+    ``hidden``: the instruction LSTM and the tracker LSTM (one size: the tracker's initial cell is the
+    encoder's last cell); ``latent``: ``s^tau`` of the VRNN; ``angle_dim``: an orientation tiled to this many
+    values (128 in the paper; a multiple of 4); ``pose_dim``: ``e^p``; ``attn_dim``: the query / key size of
+    Eqs. 2 and 4; ``cand_dim``: a candidate's embedding; ``head_hidden``: the value and Q MLPs.
+    ``dropout``: on the belief state; ``feature_dropout``: on the view features. ``elbo_weight``: the ELBO's
+    weight in :meth:`AVAST.elbo_loss`; ``kl_weight``: the KL's weight inside the ELBO (beta; 1 = Eq. 16).
+    ``noise_seed``: a 32-bit seed mixed into the keyed posterior noise."""
+
+    tracker: str = "avast"
+    word_dim: int = 64
+    hidden: int = 128
+    latent: int = 64
+    angle_dim: int = 128
+    pose_dim: int = 64
+    attn_dim: int = 64
+    cand_dim: int = 64
+    head_hidden: int = 64
+    dropout: float = 0.0
+    feature_dropout: float = 0.0
+    elbo_weight: float = 1.0
+    kl_weight: float = 1.0
+    noise_seed: int = 0
+
+    def __post_init__(self):
+        if self.tracker not in TRACKERS:
+            raise ValueError(f"tracker must be one of {TRACKERS}, got {self.tracker!r}")
+        for name in ("word_dim", "hidden", "latent", "angle_dim", "pose_dim", "attn_dim", "cand_dim", "head_hidden"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if self.angle_dim % ANGLE_VALUES:
+            raise ValueError(f"angle_dim must be a multiple of {ANGLE_VALUES}, got {self.angle_dim}")
+        for name in ("dropout", "feature_dropout"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not 0.0 <= v < 1.0:
+                raise ValueError(f"{name} must be in [0, 1), got {v!r}")
+        for name in ("elbo_weight", "kl_weight"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not (v >= 0.0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        seed = self.noise_seed
+        if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed <= _SEED_MAX:
+            raise ValueError(f"noise_seed must be an integer in [0, 2**32), got {self.noise_seed!r}")
+
+    @property
+    def angle_reps(self) -> int:
+        return self.angle_dim // ANGLE_VALUES
+
+
+# --- small pieces ------------------------------------------------------------------------------------
+
+def tile_angle(angle: torch.Tensor, reps: int) -> torch.Tensor:
+    """(*, 4) -> (*, 4 * reps): the paper's orientation feature, ``[a, a, ..., a]``."""
+    return angle.repeat((1,) * (angle.dim() - 1) + (reps,))
+
+
+class TiledLinear(nn.Module):
+    """``Linear([x; tile(angle, reps)])`` without building the tiled angle: the ``reps`` weight columns
+    that meet the same angle value are summed first. Same parameters and same result as the literal
+    layer (``tests/test_avast.py`` checks it), at the cost of a 4-wide input instead of ``4 * reps``."""
+
+    def __init__(self, feat_dim: int, angle_dim: int, out_dim: int, bias: bool = True):
+        super().__init__()
+        self.feat_dim, self.reps = feat_dim, angle_dim // ANGLE_VALUES
+        self.feat = nn.Linear(feat_dim, out_dim, bias=bias) if feat_dim else None
+        self.angle = nn.Linear(angle_dim, out_dim, bias=bias and not feat_dim)
+
+    def angle_weight(self) -> torch.Tensor:
+        """(out, 4): the tiled weight folded onto the 4 angle values."""
+        w = self.angle.weight
+        return w.view(w.shape[0], self.reps, ANGLE_VALUES).sum(1)
+
+    def forward(self, feat: torch.Tensor | None, angle: torch.Tensor) -> torch.Tensor:
+        y = F.linear(angle, self.angle_weight(), self.angle.bias)
+        return y if self.feat is None else y + self.feat(feat)
+
+    def transposed(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``q W`` split as (feature part (*, D), folded angle part (*, 4)): ``q . (W v) = (q W) . v``."""
+        return q @ self.feat.weight, q @ self.angle_weight()
+
+
+def mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(inp, hidden), nn.ReLU(), nn.Linear(hidden, out))
+
+
+def bounded_logvar(raw: torch.Tensor) -> torch.Tensor:
+    return LOGVAR_BOUND * torch.tanh(raw / LOGVAR_BOUND)
+
+
+def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, logvar_p: torch.Tensor) -> torch.Tensor:
+    """``KL(N(mu_q, var_q) || N(mu_p, var_p))`` of diagonal Gaussians, summed over the last dim. The
+    ELBO's KL (Chung et al. 2015, Eq. 16 with the arguments in the usual order): posterior first."""
+    return 0.5 * (logvar_p - logvar_q + (logvar_q.exp() + (mu_q - mu_p).pow(2)) / logvar_p.exp() - 1.0).sum(-1)
+
+
+def gaussian_logp(x: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """``ln N(x; mu, diag(exp(logvar)))``, summed over the last dim (broadcasting)."""
+    return -0.5 * ((x - mu).pow(2) * torch.exp(-logvar) + logvar + math.log(2 * math.pi)).sum(-1)
+
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1, _MIX2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
+_S8, _S27, _S30, _S31, _S40, _LOW24 = (np.uint64(v) for v in (8, 27, 30, 31, 40, 0xFFFFFF))
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """The splitmix64 finaliser (Steele et al. 2014) on uint64 arrays (numpy's uint64 arithmetic wraps:
+    defined, the same on every machine)."""
+    z = (x ^ (x >> _S30)) * _MIX1
+    z = (z ^ (z >> _S27)) * _MIX2
+    return z ^ (z >> _S31)
+
+
+def keyed_normal(key: torch.Tensor, n: int, seed: int = 0) -> torch.Tensor:
+    """Standard normal noise (*, n) float32 on ``key``'s device, a pure function of ``key`` (*, K) int64
+    (``StepInputs.key``: K = 2, (episode, step); every column is hashed, so a caller may add columns, e.g.
+    a rollout id), ``seed`` and the position: the same key gives the same noise on every call, process
+    and device; another key or seed gives independent noise.
+
+    The row's 64-bit state is ``mix(... mix(mix(seed + G) ^ key_0) ^ key_1 ...)``; its k-th output is the
+    splitmix64 stream ``mix(state + k G)``, each output split into two 24-bit uniforms for one Box-Muller
+    pair. The integer part is exact everywhere; the float32 ``log`` / ``cos`` / ``sin`` may round a last
+    bit differently on another CPU. Computed with numpy on the host (a GPU key is copied over once per
+    call: :meth:`AVAST.evaluate` draws all T steps in one call)."""
+    k = np.ascontiguousarray(key.detach().to("cpu", torch.int64).numpy()).view(np.uint64)
+    pairs = (n + 1) // 2
+    with np.errstate(over="ignore"):
+        state = _splitmix64(np.uint64(seed) + _GOLDEN)
+        for j in range(k.shape[-1]):
+            state = _splitmix64(state ^ k[..., j])
+        bits = _splitmix64(state[..., None] + np.arange(1, pairs + 1, dtype=np.uint64) * _GOLDEN)
+    scale = np.float32(1.0 / (1 << 24))
+    u1 = ((bits >> _S40).astype(np.float32) + np.float32(0.5)) * scale  # in (0, 1): log is finite
+    u2 = (((bits >> _S8) & _LOW24).astype(np.float32) + np.float32(0.5)) * scale
+    r = np.sqrt(np.float32(-2.0) * np.log(u1))
+    theta = np.float32(2.0 * math.pi) * u2
+    z = np.concatenate([r * np.cos(theta), r * np.sin(theta)], axis=-1)[..., :n]
+    return torch.from_numpy(np.ascontiguousarray(z)).to(key.device)
+
+
+class QHead(nn.Module):
+    """``Q(s, c) = w . relu(W [s; e_c] + b) + b'``, with the first layer split into a state part (once per
+    row) and a candidate part (once per candidate): equal to the MLP on the concatenation."""
+
+    def __init__(self, state_dim: int, cand_dim: int, hidden: int):
+        super().__init__()
+        self.state = nn.Linear(state_dim, hidden)
+        self.cand = nn.Linear(cand_dim, hidden, bias=False)
+        self.out = nn.Linear(hidden, 1)
+
+    def forward(self, state: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
+        return self.out(F.relu(self.state(state).unsqueeze(-2) + self.cand(cand))).squeeze(-1)
+
+
+# --- the model -----------------------------------------------------------------------------------------
+
+class AVAST(Policy):
+    """AST / AVAST state tracker + navigator (see the module doc). State: ``(h, c)`` of the tracker LSTM,
+    each (B, hidden)."""
+
+    name = "avast"
+
+    def __init__(self, config: AVASTConfig, vocab_size: int, feature_dim: int):
+        super().__init__(config, vocab_size, feature_dim)
+        c = config
+        H, A, D, Z = c.hidden, c.attn_dim, feature_dim, c.latent
+        self.variational = c.tracker == "avast"
+        view_dim = D + c.angle_dim  # v_i = [v^ResNet; v^Orientation]
+        obs_dim = view_dim + c.pose_dim  # [e^v; e^p]
+        # Eq. 1: f_u over word embeddings, g_tau0 for h_0^tau
+        self.embed = nn.Embedding(vocab_size, c.word_dim, padding_idx=0)
+        self.f_u = nn.LSTM(c.word_dim, H, batch_first=True)
+        self.g_tau0 = nn.Linear(H, H)
+        # Eq. 2: W_v^q, W_v^k (a key bias would add the same q.b to every view: it cancels in the softmax)
+        self.view_query = nn.Linear(H, A, bias=False)
+        self.view_key = TiledLinear(D, c.angle_dim, A, bias=False)
+        # Eq. 3: f_p
+        self.f_p = TiledLinear(0, c.angle_dim, c.pose_dim)
+        # Eq. 4: W_u^q, W_u^k, W_u^v
+        self.word_query = nn.Linear(H, A, bias=False)
+        self.word_key = nn.Linear(H, A, bias=False)
+        self.word_value = nn.Linear(H, H, bias=False)
+        if self.variational:
+            self.prior = mlp(H, H, 2 * Z)  # Eq. 9
+            self.posterior = mlp(obs_dim + H, H, 2 * Z)  # Eq. 10
+            self.decoder = mlp(Z + H, H, 2 * view_dim)  # Eq. 11
+            self.g_tau = nn.LSTMCell(obs_dim + Z, H)  # Eq. 8
+            belief_dim = H + Z
+        else:
+            self.g_tau = nn.LSTMCell(obs_dim, H)  # Eq. 7
+            belief_dim = H + H
+        # the policy over candidates, value and twin Q heads
+        self.cand_embed = TiledLinear(D, c.angle_dim, c.cand_dim)
+        self.stop_embed = nn.Parameter(torch.randn(c.cand_dim) * 0.1)
+        self.policy_proj = nn.Linear(belief_dim, c.cand_dim)
+        self.value_head = mlp(belief_dim, c.head_hidden, 1)
+        self.q1_head = QHead(belief_dim, c.cand_dim, c.head_hidden)
+        self.q2_head = QHead(belief_dim, c.cand_dim, c.head_hidden)
+        self.drop = nn.Dropout(c.dropout)
+        self.feat_drop = nn.Dropout(c.feature_dropout)
+
+    # --- language ------------------------------------------------------------------------------------
+    def encode_language(self, tokens: torch.Tensor, lengths: torch.Tensor) -> Language:
+        """Eq. 1. ``tokens`` (B, L) long (padding id 0), ``lengths`` (B,) in [1, L]: packed, so the
+        padding never reaches the LSTM. ``extra``: ``h0`` = g_tau0(h_L^u) (tanh), ``c0`` = the encoder's
+        last cell (text under Eq. 6), and the instruction keys / values of Eq. 4 (once per episode)."""
+        B, L = tokens.shape
+        lens = lengths.detach().to("cpu", torch.long)
+        if B and (int(lens.min()) < 1 or int(lens.max()) > L):
+            raise ValueError(f"instruction lengths must be in [1, {L}], got {lens.tolist()}")
+        packed = pack_padded_sequence(self.embed(tokens.long()), lens, batch_first=True, enforce_sorted=False)
+        out, (h_n, c_n) = self.f_u(packed)
+        Hu, _ = pad_packed_sequence(out, batch_first=True, total_length=L)
+        mask = torch.arange(L, device=tokens.device) < lengths.to(tokens.device).unsqueeze(-1)
+        h_last, c_last = h_n[-1], c_n[-1]
+        extra = {"h0": torch.tanh(self.g_tau0(h_last)), "c0": c_last,
+                 "word_keys": self.word_key(Hu), "word_values": self.word_value(Hu)}
+        return Language(tokens=Hu, mask=mask, summary=h_last, extra=extra)
+
+    def initial_state(self, language: Language):
+        return language.extra["h0"], language.extra["c0"]
+
+    # --- one step --------------------------------------------------------------------------------------
+    def attend_views(self, h_prev: torch.Tensor, pano: torch.Tensor, view_angle: torch.Tensor):
+        """Eq. 2: ``e^v = softmax(q_v K_v^T / sqrt(A)) V`` with ``q_v = h_{t-1} W_v^q``, ``K_v = V W_v^k``.
+        Computed as ``(q_v W_v^k) . v_i`` so no (36, A) key matrix is built. Returns e^v as (feature part
+        (B, D), angle part (B, 4)); the full e^v is ``[feature; tile(angle)]``."""
+        qf, qa = self.view_key.transposed(self.view_query(h_prev))
+        scores = (pano @ qf.unsqueeze(-1)).squeeze(-1) + (view_angle @ qa.unsqueeze(-1)).squeeze(-1)
+        alpha = torch.softmax(scores * (self.config.attn_dim ** -0.5), dim=-1).unsqueeze(-2)  # (B, 1, 36)
+        return (alpha @ pano).squeeze(-2), (alpha @ view_angle).squeeze(-2)
+
+    def summarise(self, language: Language, h: torch.Tensor) -> torch.Tensor:
+        """Eq. 4: ``s^u = softmax(q_u K_u^T / sqrt(A)) V_u``, query ``h_t^tau``, padding masked out."""
+        q = self.word_query(h).unsqueeze(-1)  # (B, A, 1)
+        scores = (language.extra["word_keys"] @ q).squeeze(-1) * (self.config.attn_dim ** -0.5)
+        alpha = torch.softmax(scores.masked_fill(~language.mask, float("-inf")), dim=-1)
+        return (alpha.unsqueeze(-2) @ language.extra["word_values"]).squeeze(-2)
+
+    def candidate_embeddings(self, inputs: StepInputs) -> torch.Tensor:
+        """(B, C, cand_dim): f_c([cand_feat; tile(cand_angle)]); STOP's is learned."""
+        feat = inputs.cand_feat
+        if self.config.feature_dropout > 0:
+            feat = self.feat_drop(feat)
+        emb = self.cand_embed(feat, inputs.cand_angle)
+        return torch.where(inputs.stop_mask.unsqueeze(-1), self.stop_embed, emb)
+
+    def posterior_noise(self, inputs: StepInputs) -> torch.Tensor:
+        """The reparameterisation noise of this step: keyed by ``inputs.key`` (see :func:`keyed_normal`)."""
+        return keyed_normal(inputs.key, self.config.latent, self.config.noise_seed).to(inputs.pano.dtype)
+
+    def act(self, language: Language, state, inputs: StepInputs) -> StepOutput:
+        """One decision per row (``inputs`` with leading dims (B,); ``state`` ``None`` = the start)."""
+        return self.step(language, state, inputs, self.posterior_noise(inputs) if self.stochastic else None)
+
+    @property
+    def stochastic(self) -> bool:
+        """Whether ``s^tau`` is sampled now: AVAST in training mode (``eval()``: the posterior mean)."""
+        return self.variational and self.training
+
+    def evaluate(self, language: Language, inputs: StepInputs, valid: torch.Tensor) -> StepOutput:
+        """:meth:`step` through time (inputs (B, T)), exactly as acting step by step would (the keyed noise
+        of all T steps is drawn in one call). ``valid`` is not needed: the recurrence only runs forward,
+        so padded steps after an episode's end change none of its real steps."""
+        B, T = inputs.lead
+        noise = self.posterior_noise(inputs) if self.stochastic else None
+        state = self.initial_state(language)
+        outs = []
+        for t in range(T):
+            out = self.step(language, state, inputs.select((slice(None), t)), None if noise is None else noise[:, t])
+            outs.append(out)
+            state = out.state
+        stack = lambda k: torch.stack([getattr(o, k) for o in outs], dim=1)  # noqa: E731
+        aux = {k: torch.stack([o.aux[k] for o in outs], dim=1) for k in outs[0].aux} if outs else {}
+        return StepOutput(stack("logits"), stack("value"), stack("q1"), stack("q2"), state, aux)
+
+    def step(self, language: Language, state, inputs: StepInputs, noise: torch.Tensor | None) -> StepOutput:
+        """Eqs. 2-4 and 7-11 for one step; ``noise`` (B, latent): the reparameterisation noise (AVAST in
+        training mode), ``None``: use the posterior mean."""
+        c = self.config
+        h_prev, c_prev = self.initial_state(language) if state is None else state
+        pano = self.feat_drop(inputs.pano) if c.feature_dropout > 0 else inputs.pano
+        ev_feat, ev_angle = self.attend_views(h_prev, pano, inputs.view_angle)  # Eq. 2
+        e_p = torch.tanh(self.f_p(None, inputs.pose))  # Eq. 3
+        obs = torch.cat([ev_feat, tile_angle(ev_angle, c.angle_reps), e_p], dim=-1)  # [e^v; e^p]
+        B, C = inputs.cand_mask.shape
+        if self.variational:
+            mu_p, lv_p = self.prior(h_prev).chunk(2, dim=-1)  # Eq. 9
+            mu_q, lv_q = self.posterior(torch.cat([obs, h_prev], dim=-1)).chunk(2, dim=-1)  # Eq. 10
+            lv_p, lv_q = bounded_logvar(lv_p), bounded_logvar(lv_q)
+            s_tau = mu_q if noise is None else mu_q + torch.exp(0.5 * lv_q) * noise  # reparameterisation
+            h, cell = self.g_tau(torch.cat([obs, s_tau], dim=-1), (h_prev, c_prev))  # Eq. 8
+            kl = gaussian_kl(mu_q, lv_q, mu_p, lv_p)  # KL(q || p): see the module doc
+            recon_logp, recon_mask = self.intention_logp(s_tau, h_prev, inputs)  # Eq. 11
+        else:
+            h, cell = self.g_tau(obs, (h_prev, c_prev))  # Eq. 7
+            s_tau = h
+            kl = h.new_zeros(B)
+            recon_logp, recon_mask = h.new_zeros(B, C), torch.zeros_like(inputs.cand_mask)
+        s_u = self.summarise(language, h)  # Eq. 4
+        belief = torch.cat([s_u, s_tau], dim=-1)  # s_t = [s^u; s^tau]
+        if c.dropout > 0:
+            belief = self.drop(belief)
+        emb = self.candidate_embeddings(inputs)
+        scores = (emb @ self.policy_proj(belief).unsqueeze(-1)).squeeze(-1)
+        logits = masked_logits(scores, inputs.cand_mask)
+        value = self.value_head(belief).squeeze(-1)
+        q1 = self.q1_head(belief, emb).masked_fill(~inputs.cand_mask, 0.0)
+        q2 = self.q2_head(belief, emb).masked_fill(~inputs.cand_mask, 0.0)
+        aux = {"kl": kl, "recon_logp": recon_logp, "recon_mask": recon_mask}
+        return StepOutput(logits, value, q1, q2, (h, cell), aux)
+
+    def intention_logp(self, s_tau: torch.Tensor, h_prev: torch.Tensor, inputs: StepInputs):
+        """Eq. 11 for every candidate at once: ``ln p(v_c | s^tau_t, h_{t-1})``, ``v_c = [cand_feat_c;
+        tile(cand_angle_c)]`` the view candidate ``c`` moves toward, under the decoded diagonal Gaussian.
+        Returns (recon_logp (B, C), recon_mask (B, C)); entries outside the mask are 0. The per-row terms
+        (``log det``, the inverse variances) are computed once, not once per candidate."""
+        D, reps = self.feature_dim, self.config.angle_reps
+        mu, lv = self.decoder(torch.cat([s_tau, h_prev], dim=-1)).chunk(2, dim=-1)
+        lv = bounded_logvar(lv)
+        w = torch.exp(-lv).unsqueeze(-2)  # 1 / var, (B, 1, D + angle_dim)
+        mu = mu.unsqueeze(-2)
+        sq = ((inputs.cand_feat - mu[..., :D]).pow(2) * w[..., :D]).sum(-1)
+        sq = sq + ((tile_angle(inputs.cand_angle, reps) - mu[..., D:]).pow(2) * w[..., D:]).sum(-1)
+        logp = -0.5 * (sq + (lv.sum(-1) + lv.shape[-1] * math.log(2 * math.pi)).unsqueeze(-1))
+        recon_mask = inputs.cand_mask & ~inputs.stop_mask
+        return logp.masked_fill(~recon_mask, 0.0), recon_mask
+
+    # --- the ELBO (Eq. 16) ---------------------------------------------------------------------------------
+    def elbo_terms(self, out: StepOutput, actions: torch.Tensor, valid: torch.Tensor) -> dict:
+        """Per step (leading dims of ``actions``, e.g. (B, T)), from an ``act`` / ``evaluate`` output and
+        the actions taken: ``recon`` = ln p(intention view of the taken action) (0 for STOP), ``kl``, and
+        ``elbo = recon - kl_weight * kl``; all 0 where ``valid`` is False."""
+        a = actions.long().clamp(min=0).unsqueeze(-1)
+        valid = valid.bool()
+        moved = out.aux["recon_mask"].gather(-1, a).squeeze(-1) & valid
+        recon = out.aux["recon_logp"].gather(-1, a).squeeze(-1).masked_fill(~moved, 0.0)
+        kl = out.aux["kl"].masked_fill(~valid, 0.0)
+        return {"recon": recon, "kl": kl, "elbo": recon - self.config.kl_weight * kl}
+
+    def elbo_loss(self, out: StepOutput, actions: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """``elbo_weight * -ELBO``, averaged over valid steps and divided by the observation size
+        (``feature_dim + angle_dim``: nats per observed value, so the weight does not depend on D)."""
+        elbo = self.elbo_terms(out, actions, valid)["elbo"]
+        n = valid.sum().clamp(min=1) * (self.feature_dim + self.config.angle_dim)
+        return -self.config.elbo_weight * elbo.sum() / n
+
+    def elbo(self, language: Language, inputs: StepInputs, actions: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """The per-step ELBO (B, T) of stored episodes (re-runs :meth:`evaluate`; a learner that already
+        has the ``evaluate`` output should call :meth:`elbo_terms` on it instead)."""
+        return self.elbo_terms(self.evaluate(language, inputs, valid), actions, valid)["elbo"]
