@@ -79,22 +79,24 @@ class RolloutWorker:
             self._stale = True  # re-encoded on the next run that uses the policy
             return
         tokens = torch.from_numpy(self.env.ep_tokens[self.env.ep[slots], : self.width]).long()
-        with torch.no_grad():
+        with torch.inference_mode():  # the cache is only read by act(), never by autograd
             lang = self.policy.encode_language(tokens, (tokens != 0).sum(1).clamp(min=1))
-        pad = self.width - lang.tokens.shape[1]
-        toks = torch.nn.functional.pad(lang.tokens, (0, 0, 0, pad))
-        mask = torch.nn.functional.pad(lang.mask, (0, pad))
-        if self.lang is None:
-            self.lang = Language(toks, mask, lang.summary, dict(lang.extra))
-        else:
-            idx = torch.from_numpy(slots)
-            self.lang.tokens[idx], self.lang.mask[idx], self.lang.summary[idx] = toks, mask, lang.summary
-            for k, v in lang.extra.items():
-                self.lang.extra[k][idx] = v
-        init = self.policy.initial_state(self.lang)
-        rows = torch.zeros(self.env.B, dtype=torch.bool)
-        rows[torch.from_numpy(slots)] = True
-        self.state = init if self.state is None else merge_rows(self.state, init, rows)
+            L = lang.tokens.shape[1]
+            pad = lambda t: torch.nn.functional.pad(t, (0, 0) * (t.dim() - 2) + (0, self.width - L))  # noqa: E731
+            wide = lambda t: pad(t) if t.dim() >= 2 and t.shape[1] == L else t  # noqa: E731
+            toks, mask = pad(lang.tokens), torch.nn.functional.pad(lang.mask, (0, self.width - L))
+            extra = {k: wide(v) for k, v in lang.extra.items()}
+            if self.lang is None:
+                self.lang = Language(toks, mask, lang.summary, extra)
+            else:
+                idx = torch.from_numpy(slots)
+                self.lang.tokens[idx], self.lang.mask[idx], self.lang.summary[idx] = toks, mask, lang.summary
+                for k, v in extra.items():
+                    self.lang.extra[k][idx] = v
+            init = self.policy.initial_state(self.lang)
+            rows = torch.zeros(self.env.B, dtype=torch.bool)
+            rows[torch.from_numpy(slots)] = True
+            self.state = init if self.state is None else merge_rows(self.state, init, rows)
 
     def reset(self, seed: int | None = None) -> None:
         self.obs = self.env.reset(seed=seed)
@@ -126,7 +128,7 @@ class RolloutWorker:
                 logp = torch.zeros(env.B, env.C)
             else:
                 x = self.inputs(obs)
-                with torch.no_grad():
+                with torch.inference_mode():
                     step = self.policy.act(self.lang, self.state, x)
                 self.state = step.state
                 logp = torch.log_softmax(step.logits, dim=-1)

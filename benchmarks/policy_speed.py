@@ -85,7 +85,7 @@ def main() -> None:
                 build = InputBuilder(env.world, features)
                 x = build(obs)
                 tokens = torch.from_numpy(obs["instruction"]).long()
-                with torch.no_grad():
+                with torch.inference_mode():
                     lang = policy.encode_language(tokens, (tokens != 0).sum(1))
                     state = policy.initial_state(lang)
                     per_call = timed(lambda: policy.act(lang, state, x), args.seconds)

@@ -66,9 +66,12 @@ class Learner:
         out, x, valid = self._forward(episodes)
         T = valid.shape[1]
         mask = x.cand_mask
-        if algo in ("bc", "dagger"):
+        if algo == "bc":
             labels = self._pad(episodes, "oracle_actions", T, np.int64)
             losses = algos.bc_loss(out.logits, mask, labels, valid, algos.BCConfig())
+        elif algo == "dagger":
+            labels = self._pad(episodes, "oracle_actions", T, np.int64)
+            losses = algos.dagger_loss(out.logits, mask, labels, valid, algos.DAggerConfig())
         else:
             actions = self._pad(episodes, "actions", T, np.int64)
             rewards = self._pad(episodes, "rewards", T, np.float32)
@@ -76,10 +79,10 @@ class Learner:
             losses = algos.reinforce_loss(out.logits, mask, out.value, actions, rewards, valid, self.reinforce,
                                           behaviour_logp=behaviour)
         loss = losses["loss"]
-        stats = {f"{algo}/{k}": float(v) for k, v in losses.items()}
+        stats = {f"train/{algo}_{k}": float(v) for k, v in losses.items()}
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        stats["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.grad_clip))
+        stats["train/grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.grad_clip))
         self.optimizer.step()
         self.updates += 1
         self.version += 1

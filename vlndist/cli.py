@@ -109,6 +109,16 @@ def _quickstart(args) -> int:
     return 0
 
 
+def _train(args) -> int:
+    """Train a policy locally (one process) as a config says; prints the evaluation table at the end."""
+    from learner.config import load_config
+    from learner.local import train
+
+    config = load_config(args.config, args.set or [])
+    train(config, Path(args.out) if args.out else None, tracking_uri=args.tracking_uri)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="vlndist", description=__import__("vlndist").__doc__)
     p.add_argument("--version", action="version", version=f"vlndist {__import__('vlndist').__version__}")
@@ -120,6 +130,13 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--split", default="val_unseen")
     q.set_defaults(func=_quickstart)
+
+    t = sub.add_parser("train", help="train a policy in one process (configs/*.yaml)", description=_train.__doc__)
+    t.add_argument("--config", required=True, help="an experiment config (YAML), e.g. configs/smoke.yaml")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value (repeatable)")
+    t.add_argument("--out", help="run directory (default: $VLNDIST_RUNS/<name>-<time>, VLNDIST_RUNS=./runs)")
+    t.add_argument("--tracking-uri", help="an MLflow tracking URI (default: SQLite in the run directory)")
+    t.set_defaults(func=_train)
 
     d = sub.add_parser("data", help="validate, generate and describe R2R-format data directories")
     dsub = d.add_subparsers(dest="data_command", metavar="ACTION", required=True)

@@ -1,0 +1,63 @@
+"""Local training end to end on the smoke config: the run directory, MLflow, and config errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from learner.config import load_config
+from learner.local import train
+from vlndist.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "smoke"
+    config = load_config(ROOT / "configs" / "smoke.yaml", ["time_budget_s=60"])
+    results = train(config, out, quiet=True)
+    return out, results
+
+
+def test_run_directory_layout(smoke_run):
+    out, results = smoke_run
+    for rel in ("config.yaml", "vocab.json", "policy/policy.json", "policy/weights.safetensors",
+                "eval/val_seen/metrics.json", "eval/val_seen/results.json", "mlflow/mlflow.db"):
+        assert (out / rel).is_file(), rel
+    saved = json.loads((out / "eval" / "val_seen" / "metrics.json").read_text())
+    assert {"sr", "ne", "tl", "spl", "osr", "ndtw", "sdtw", "cls", "n"} <= set(saved)
+    assert saved["sr"] == pytest.approx(results["val_seen"]["sr"]) and saved["n"] == 384
+
+
+def test_results_file_scores_the_same_as_metrics_json(smoke_run, capsys):
+    out, _ = smoke_run
+    data = __import__("yaml").safe_load((out / "config.yaml").read_text())["data"]
+    assert main(["eval-file", "--data", data, "--split", "val_seen", "--results",
+                 str(out / "eval" / "val_seen" / "results.json"), "--json"]) == 0
+    scored = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    saved = json.loads((out / "eval" / "val_seen" / "metrics.json").read_text())
+    for k in ("sr", "ne", "tl", "spl", "osr", "ndtw", "sdtw", "cls"):
+        assert scored[k] == pytest.approx(saved[k]), k
+
+
+def test_mlflow_holds_one_finished_run_with_fixed_metric_names(smoke_run):
+    import mlflow
+
+    out, _ = smoke_run
+    client = mlflow.tracking.MlflowClient(f"sqlite:///{out / 'mlflow' / 'mlflow.db'}")
+    runs = client.search_runs([client.get_experiment_by_name("smoke").experiment_id])
+    assert len(runs) == 1 and runs[0].info.status == "FINISHED"
+    keys = set(runs[0].data.metrics)
+    assert {"eval/val_seen/sr", "eval/val_seen/spl", "train/reinforce_loss", "train/grad_norm", "rollout/steps_per_s"} <= keys
+
+
+def test_bad_config_values_are_named(tmp_path):
+    with pytest.raises(ValueError, match="unknown config key 'lerning_rate'"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["lerning_rate=0.1"])
+    with pytest.raises(ValueError, match="env option reward='dist' is invalid"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["env.reward=dist"])
+    with pytest.raises(ValueError, match="phase algo='ppo' is invalid"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: ppo, updates: 3}]"])
