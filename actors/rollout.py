@@ -20,6 +20,7 @@ from vlndist.models import InputBuilder, Language, build_policy
 from vlndist.replay import EpisodeRecord
 
 MODES = ("sample", "greedy", "teacher", "dagger")
+ABLATIONS = ("none", "language", "vision")  # instructions replaced by padding / features by zeros
 
 
 @dataclass
@@ -52,12 +53,16 @@ def merge_rows(old, new, rows: torch.Tensor):
 
 class RolloutWorker:
     def __init__(self, data_dir, split: str, batch_size: int, env_config: EnvConfig, model: str, model_config: dict,
-                 vocab, feature_options: dict | None = None, seed: int = 0, worker_id: int = 0):
+                 vocab, feature_options: dict | None = None, seed: int = 0, worker_id: int = 0, ablate: str = "none"):
         self.data = DataDir(data_dir)
         self.vocab = vocab
         self.env = BatchEnv(self.data, split, batch_size, env_config.replace(seed=seed), vocab=vocab)
         self.features = FeatureStore.open(self.data.root, "objects", **(feature_options or {}))
-        self.inputs = InputBuilder(self.env.world, self.features)
+        if ablate not in ABLATIONS:
+            raise ValueError(f"ablate={ablate!r} is invalid: expected one of {', '.join(ABLATIONS)}")
+        if ablate == "language":
+            self.env.blank_instructions()
+        self.inputs = InputBuilder(self.env.world, self.features, zero_features=ablate == "vision")
         self.policy = build_policy(model, model_config, len(vocab), self.features.dim).eval()
         self.version = -1
         self.rng = np.random.default_rng([seed, worker_id])

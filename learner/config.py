@@ -61,6 +61,7 @@ class TrainConfig:
     time_budget_s: float = 0.0  # 0: no limit
     seed: int = 0
     torch_threads: int = 2
+    ablate: str = "none"  # "language": instructions replaced by padding; "vision": features by zeros
 
     def __post_init__(self):
         EnvConfig.from_kwargs(**self.env)  # validates the env options, naming a bad one
@@ -69,6 +70,8 @@ class TrainConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"config {name}={v!r} is invalid: expected an int >= 1")
+        if self.ablate not in ("none", "language", "vision"):
+            raise ValueError(f"config ablate={self.ablate!r} is invalid: expected none, language or vision")
         if not (isinstance(self.lr, (int, float)) and self.lr > 0):
             raise ValueError(f"config lr={self.lr!r} is invalid: expected a positive number")
 

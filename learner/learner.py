@@ -24,11 +24,13 @@ ALGOS = ("bc", "dagger", "reinforce")
 class Learner:
     def __init__(self, policy: Policy, data: DataDir, split: str, env_config: EnvConfig, vocab,
                  features: FeatureStore, batch_episodes: int, lr: float = 1e-4, grad_clip: float = 2.0,
-                 reinforce: "algos.REINFORCEConfig | None" = None, elbo_weight: float = 0.0):
+                 reinforce: "algos.REINFORCEConfig | None" = None, elbo_weight: float = 0.0, ablate: str = "none"):
         self.policy = policy
         env = BatchEnv(data, split, batch_episodes, env_config, vocab=vocab, autoreset=False)
         self.env = env
-        self.inputs = InputBuilder(env.world, features)
+        if ablate == "language":
+            env.blank_instructions()
+        self.inputs = InputBuilder(env.world, features, zero_features=ablate == "vision")
         self.optimizer = torch.optim.AdamW(policy.parameters(), lr=lr, weight_decay=0.0)
         self.grad_clip = grad_clip
         self.reinforce = reinforce or algos.REINFORCEConfig()

@@ -116,17 +116,18 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
     features = FeatureStore.open(data_dir, "objects", **feature_options)
     policy = build_policy(config.model, config.model_config, len(vocab), features.dim)
     worker = RolloutWorker(data_dir, config.train_split, config.envs, env_config.replace(shuffle=True),
-                           config.model, config.model_config, vocab, feature_options, seed=config.seed)
+                           config.model, config.model_config, vocab, feature_options, seed=config.seed,
+                           ablate=config.ablate)
     learner = Learner(policy, data, config.train_split, env_config.replace(shuffle=True), vocab, features,
                       config.batch_episodes, lr=config.lr, grad_clip=config.grad_clip,
-                      reinforce=REINFORCEConfig(gamma=config.gamma, ent_coef=config.entropy))
+                      reinforce=REINFORCEConfig(gamma=config.gamma, ent_coef=config.entropy), ablate=config.ablate)
     eval_config = env_config.replace(full_metrics=True, shuffle=False)
     evaluators: dict[str, RolloutWorker] = {}
 
     def evaluator(split: str) -> RolloutWorker:
         if split not in evaluators:
             evaluators[split] = RolloutWorker(data_dir, split, 64, eval_config, config.model, config.model_config,
-                                              vocab, feature_options, seed=config.seed + 1)
+                                              vocab, feature_options, seed=config.seed + 1, ablate=config.ablate)
         evaluators[split].set_weights(learner.weights(), learner.version)
         return evaluators[split]
 

@@ -61,3 +61,26 @@ def test_bad_config_values_are_named(tmp_path):
         load_config(ROOT / "configs" / "smoke.yaml", ["env.reward=dist"])
     with pytest.raises(ValueError, match="phase algo='ppo' is invalid"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: ppo, updates: 3}]"])
+
+
+def test_ablations_blank_the_instructions_or_the_features(default_world):
+    import numpy as np
+
+    from actors.rollout import RolloutWorker
+    from vlndist.data import DataDir
+    from vlndist.data.tokenizer import Vocabulary
+    from vlndist.env.config import EnvConfig
+
+    data = DataDir(default_world[0])
+    vocab = Vocabulary.build(e.instruction for e in data.episodes("train"))
+    kw = dict(model="avast", model_config={"tracker": "ast", "hidden": 16}, vocab=vocab, feature_options={"dim": 32})
+    lang = RolloutWorker(data.root, "val_seen", 4, EnvConfig(action_space="panoramic"), ablate="language", **kw)
+    assert (lang.env.ep_tokens[:, 0] == vocab.cls_id).all() and (lang.env.ep_tokens[:, 1] == vocab.eos_id).all()
+    assert not lang.env.ep_tokens[:, 2:].any()
+    vision = RolloutWorker(data.root, "val_seen", 4, EnvConfig(action_space="panoramic"), ablate="vision", **kw)
+    x = vision.inputs(vision.env.reset(seed=0))
+    assert not x.pano.any() and not x.cand_feat.any() and x.cand_angle.any()
+    full = RolloutWorker(data.root, "val_seen", 4, EnvConfig(action_space="panoramic"), **kw)
+    assert full.inputs(full.env.reset(seed=0)).pano.any() and np.count_nonzero(full.env.ep_tokens[:, 2:]) > 0
+    with pytest.raises(ValueError, match="config ablate='sound' is invalid"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["ablate=sound"])

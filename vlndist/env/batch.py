@@ -399,6 +399,15 @@ class BatchEnv:
             self._start(b)
         return done
 
+    def blank_instructions(self) -> None:
+        """The language ablation: every instruction becomes ``[CLS] [EOS]`` followed by padding."""
+        if self.vocab is None:
+            raise ValueError("blank_instructions needs an env made with a vocabulary")
+        self.ep_tokens[:] = self.vocab.pad_id
+        self.ep_tokens[:, 0], self.ep_tokens[:, 1] = self.vocab.cls_id, self.vocab.eos_id
+        if self.obs is not None:
+            self.obs["instruction"] = self.ep_tokens[self.ep]
+
     def start_episodes(self, slots, episodes) -> dict:
         """Start the given episodes (indices into ``self.episodes``) in the given slots now."""
         self._start(np.asarray(slots, dtype=np.int64), np.asarray(episodes, dtype=np.int64))

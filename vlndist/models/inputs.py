@@ -81,7 +81,8 @@ def _sincos(heading: np.ndarray, elevation: np.ndarray) -> np.ndarray:
 class InputBuilder:
     """Turns env observations (ids) into :class:`StepInputs` using one FeatureStore."""
 
-    def __init__(self, world: World, features: FeatureStore):
+    def __init__(self, world: World, features: FeatureStore, zero_features: bool = False):
+        """``zero_features``: every feature replaced by zeros (the vision ablation)."""
         self.world, self.features = world, features
         rows = np.full(world.num_viewpoints, -1, dtype=np.int64)
         for k, scan in enumerate(world.scans):
@@ -91,7 +92,7 @@ class InputBuilder:
             g = int(missing[0])
             raise KeyError(f"{features.source}: no features for {world.scan_of(g).name}_{world.ids[g]}")
         self.rows = np.maximum(rows, 0)
-        self.array = features.array
+        self.array = np.zeros(features.array.shape, np.float32) if zero_features else features.array
         self.pooled = np.asarray(self.array, dtype=np.float32).mean(axis=1)  # (rows, D) once
         view = np.arange(36)
         self._view_heading = (view % 12) * (np.pi / 6)
