@@ -24,7 +24,7 @@ ALGOS = ("bc", "dagger", "reinforce")
 class Learner:
     def __init__(self, policy: Policy, data: DataDir, split: str, env_config: EnvConfig, vocab,
                  features: FeatureStore, batch_episodes: int, lr: float = 1e-4, grad_clip: float = 2.0,
-                 reinforce: "algos.REINFORCEConfig | None" = None, elbo_weight: float = 0.0, ablate: str = "none"):
+                 reinforce: "algos.REINFORCEConfig | None" = None, ablate: str = "none"):
         self.policy = policy
         env = BatchEnv(data, split, batch_episodes, env_config, vocab=vocab, autoreset=False)
         self.env = env
@@ -34,7 +34,6 @@ class Learner:
         self.optimizer = torch.optim.AdamW(policy.parameters(), lr=lr, weight_decay=0.0)
         self.grad_clip = grad_clip
         self.reinforce = reinforce or algos.REINFORCEConfig()
-        self.elbo_weight = elbo_weight
         self.version = 0
         self.updates = 0
 
@@ -82,6 +81,15 @@ class Learner:
                                           behaviour_logp=behaviour)
         loss = losses["loss"]
         stats = {f"train/{algo}_{k}": float(v) for k, v in losses.items()}
+        if hasattr(self.policy, "elbo_terms") and getattr(self.policy.config, "elbo_weight", 0):
+            # the AVAST ELBO (Eq. 16) as an auxiliary loss on the taken actions
+            actions = self._pad(episodes, "actions", T, np.int64)
+            terms = self.policy.elbo_terms(out, actions, valid)
+            cfg = algos.ELBOConfig(weight=self.policy.config.elbo_weight / self.policy.observation_size,
+                                   kl_weight=self.policy.config.kl_weight)
+            elbo = algos.elbo_loss(terms["kl"], terms["recon"], valid, cfg)
+            loss = loss + elbo
+            stats["train/elbo"] = float(elbo)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         stats["train/grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.grad_clip))

@@ -303,10 +303,19 @@ def test_every_parameter_gets_a_gradient(tracker):
     actions[0, 1] = 0
     m = xs.cand_mask & valid[..., None]
     loss = (out.logits.masked_fill(~m, 0.0).sum() + out.value.sum() + out.q1.sum() + out.q2.sum()
-            + model.elbo_loss(out, actions, valid))
+            + elbo_loss(model, out, actions, valid))
     loss.backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert not missing, missing
+
+
+def elbo_loss(model, out, actions, valid):
+    """The AVAST ELBO as the learner composes it: the model's per-step terms, vlndist.algos.elbo_loss."""
+    from vlndist.algos import ELBOConfig, elbo_loss as loss
+
+    terms = model.elbo_terms(out, actions, valid)
+    cfg = ELBOConfig(weight=model.config.elbo_weight / model.observation_size, kl_weight=model.config.kl_weight)
+    return loss(terms["kl"], terms["recon"], valid, cfg)
 
 
 def test_elbo_terms_pick_the_taken_action():
@@ -325,9 +334,8 @@ def test_elbo_terms_pick_the_taken_action():
     assert terms["recon"][0, 1] == rl[0, 1, 1] and terms["recon"][2, 2] == rl[2, 2, 1]
     assert terms["elbo"][1, 2] == 0 and terms["kl"][1, 2] == 0  # not a valid step
     torch.testing.assert_close(terms["elbo"], terms["recon"] - terms["kl"])
-    loss = model.elbo_loss(out, actions, valid)
+    loss = elbo_loss(model, out, actions, valid)
     torch.testing.assert_close(loss, -terms["elbo"].sum() / (valid.sum() * (D + SMALL["angle_dim"])))
-    torch.testing.assert_close(model.elbo(lang, xs, actions, valid), terms["elbo"])
     ast = make_model("ast")
     ast_out = ast.evaluate(ast.encode_language(*make_tokens()), xs, valid)
     assert not ast.elbo_terms(ast_out, actions, valid)["elbo"].any()

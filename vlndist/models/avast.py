@@ -41,9 +41,8 @@ it in ``aux``; the learner picks the taken action's entry. ``aux`` holds, per st
 - ``recon_mask`` (B, C) bool: candidates that have an intention view (valid moves; not STOP, not pads).
   A STOP moves toward no view, so a step that stops contributes only its KL term.
 
-All three are zeros for ``ast``. :meth:`AVAST.elbo_terms` / :meth:`AVAST.elbo_loss` turn an
-:meth:`~vlndist.models.core.Policy.evaluate` output plus the taken actions into the ELBO, and
-:meth:`AVAST.elbo` does both from scratch.
+All three are zeros for ``ast``. :meth:`AVAST.elbo_terms` and `vlndist.algos.elbo_loss` (as the learner composes them) turn an
+:meth:`~vlndist.models.core.Policy.evaluate` output plus the taken actions into the ELBO loss.
 
 Choices the paper leaves open: Eqs. 2 and 4 are scaled by ``1 / sqrt(attn_dim)`` (Vaswani et al.);
 ``h_0 = tanh(g_tau0(h_L^u))`` and ``c_0 = c_L^u`` (the text under Eq. 6 also says both come from the
@@ -85,7 +84,7 @@ class AVASTConfig:
     values (128 in the paper; a multiple of 4); ``pose_dim``: ``e^p``; ``attn_dim``: the query / key size of
     Eqs. 2 and 4; ``cand_dim``: a candidate's embedding; ``head_hidden``: the value and Q MLPs.
     ``dropout``: on the belief state; ``feature_dropout``: on the view features. ``elbo_weight``: the ELBO's
-    weight in :meth:`AVAST.elbo_loss`; ``kl_weight``: the KL's weight inside the ELBO (beta; 1 = Eq. 16).
+    weight in the learner's ELBO term (divided by :attr:`AVAST.observation_size`); ``kl_weight``: the KL's weight inside the ELBO (beta; 1 = Eq. 16).
     ``noise_seed``: a 32-bit seed mixed into the keyed posterior noise."""
 
     tracker: str = "avast"
@@ -409,6 +408,12 @@ class AVAST(Policy):
         return logp.masked_fill(~recon_mask, 0.0), recon_mask
 
     # --- the ELBO (Eq. 16) ---------------------------------------------------------------------------------
+    @property
+    def observation_size(self) -> int:
+        """Values per reconstructed intention view (feature + orientation): the learner divides the ELBO
+        by it (nats per observed value), so the loss weight does not depend on D."""
+        return self.feature_dim + self.config.angle_dim
+
     def elbo_terms(self, out: StepOutput, actions: torch.Tensor, valid: torch.Tensor) -> dict:
         """Per step (leading dims of ``actions``, e.g. (B, T)), from an ``act`` / ``evaluate`` output and
         the actions taken: ``recon`` = ln p(intention view of the taken action) (0 for STOP), ``kl``, and
@@ -419,15 +424,3 @@ class AVAST(Policy):
         recon = out.aux["recon_logp"].gather(-1, a).squeeze(-1).masked_fill(~moved, 0.0)
         kl = out.aux["kl"].masked_fill(~valid, 0.0)
         return {"recon": recon, "kl": kl, "elbo": recon - self.config.kl_weight * kl}
-
-    def elbo_loss(self, out: StepOutput, actions: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """``elbo_weight * -ELBO``, averaged over valid steps and divided by the observation size
-        (``feature_dim + angle_dim``: nats per observed value, so the weight does not depend on D)."""
-        elbo = self.elbo_terms(out, actions, valid)["elbo"]
-        n = valid.sum().clamp(min=1) * (self.feature_dim + self.config.angle_dim)
-        return -self.config.elbo_weight * elbo.sum() / n
-
-    def elbo(self, language: Language, inputs: StepInputs, actions: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """The per-step ELBO (B, T) of stored episodes (re-runs :meth:`evaluate`; a learner that already
-        has the ``evaluate`` output should call :meth:`elbo_terms` on it instead)."""
-        return self.elbo_terms(self.evaluate(language, inputs, valid), actions, valid)["elbo"]
