@@ -182,3 +182,25 @@ def test_reevaluating_stored_episodes_matches_acting(default_world, space, kw):
         a, b = out.logits[:, t][ok], logits[ok]
         assert torch.equal(torch.isinf(a), torch.isinf(b))
         assert torch.allclose(a[torch.isfinite(a)], b[torch.isfinite(b)], atol=1e-5)
+
+
+def test_a_corrupt_saved_policy_is_an_error_naming_the_file(tmp_path):
+    from vlndist.data import DataError
+
+    m = model()
+    vocab = Vocabulary([f"w{i}" for i in range(16)])
+    m.save(tmp_path / "p", vocab)
+    weights = tmp_path / "p" / "weights.safetensors"
+    weights.write_bytes(weights.read_bytes()[: 100])
+    with pytest.raises(DataError, match=r"weights\.safetensors: cannot read the weights"):
+        load_policy(tmp_path / "p")
+    m.save(tmp_path / "q", vocab)
+    (tmp_path / "q" / "policy.json").write_text('{"format": "vlndist-policy-1", "model": "tree_transformer"')
+    with pytest.raises(DataError, match=r"policy\.json: cannot read the policy description"):
+        load_policy(tmp_path / "q")
+    m.save(tmp_path / "r", vocab)
+    other = TreeTransformer(TreeTransformerConfig(**{**SMALL, "hidden": 16}), 20, D)
+    other.save(tmp_path / "s", vocab)
+    (tmp_path / "r" / "weights.safetensors").write_bytes((tmp_path / "s" / "weights.safetensors").read_bytes())
+    with pytest.raises(DataError, match="weights do not match the model"):
+        load_policy(tmp_path / "r")
