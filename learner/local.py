@@ -58,7 +58,7 @@ def default_run_dir(config: TrainConfig) -> Path:
 class Tracker:
     """MLflow run of a training (SQLite store in the run directory unless a URI is given)."""
 
-    def __init__(self, run_dir: Path, config: TrainConfig, uri: str | None):
+    def __init__(self, run_dir: Path, config: TrainConfig, uri: str | None, run_id: str | None = None):
         import mlflow
 
         self.mlflow = mlflow
@@ -68,6 +68,9 @@ class Tracker:
         exp = mlflow.get_experiment_by_name(config.name)
         exp_id = exp.experiment_id if exp else mlflow.create_experiment(
             config.name, artifact_location=(run_dir / "mlflow" / "artifacts").as_uri())
+        if run_id is not None:  # a resumed training continues its MLflow run
+            self.run = mlflow.start_run(run_id=run_id)
+            return
         self.run = mlflow.start_run(experiment_id=exp_id, run_name=run_dir.name)
         flat = {}
 
@@ -98,8 +101,78 @@ def _eval_metrics(prefix: str, summary: dict) -> dict:
     return {f"{prefix}/{k}": summary.get(k) for k in keys}
 
 
-def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None = None, quiet: bool = False) -> dict:
-    """Train as the config says; returns {split: summary} of the final evaluation."""
+CHECKPOINT_FORMAT = "vlndist-checkpoint-1"
+
+
+def _boundary(worker: RolloutWorker, config: TrainConfig, step: int) -> None:
+    """At every checkpoint boundary the rollout stream restarts from a seed derived from (seed, step), in
+    the uninterrupted run and in a resumed one alike: what follows a checkpoint depends only on what the
+    checkpoint holds, which is what makes ``--resume`` exact. Episodes in flight at the boundary are
+    dropped (in both runs)."""
+    seed = int(np.random.SeedSequence([config.seed, step]).generate_state(1)[0])
+    worker.rng = np.random.default_rng([config.seed, step, 1])
+    worker.torch_rng.manual_seed(seed)
+    torch.manual_seed(seed)
+    worker.reset(seed=seed % (2 ** 31))
+
+
+def save_checkpoint(run: Path, step: int, learner: Learner, state: dict, keep: int = 2) -> Path:
+    """``RUN/checkpoints/step-<n>/``: weights (safetensors), optimiser state, best policy, counters. Written
+    into a temporary directory, then renamed: a checkpoint directory is complete or absent."""
+    from safetensors.torch import save_file
+
+    root = run / "checkpoints"
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = root / f".step-{step}.tmp"
+    if tmp.exists():
+        import shutil
+
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    save_file({k: v.contiguous() for k, v in learner.weights().items()}, str(tmp / "weights.safetensors"))
+    if state.get("best") is not None:
+        save_file({k: v.contiguous() for k, v in state["best"].items()}, str(tmp / "best.safetensors"))
+    torch.save(learner.optimizer.state_dict(), tmp / "optimizer.pt")
+    meta = {"format": CHECKPOINT_FORMAT, "step": step, "version": learner.version, "updates": learner.updates,
+            "best_sr": state["best_sr"], "mlflow_run_id": state["run_id"], "episodes": state["episodes"]}
+    (tmp / "state.json").write_text(json.dumps(meta))
+    final = root / f"step-{step}"
+    os.replace(tmp, final)
+    for old in sorted(root.glob("step-*"), key=lambda p: int(p.name.split("-")[1]))[:-keep]:
+        import shutil
+
+        shutil.rmtree(old)
+    return final
+
+
+def load_checkpoint(run: Path) -> tuple[Path, dict]:
+    """The newest readable checkpoint of a run (a corrupt one is reported and the previous one used);
+    FileNotFoundError when there is none."""
+    from safetensors.torch import load_file
+
+    root = run / "checkpoints"
+    dirs = sorted(root.glob("step-*"), key=lambda p: int(p.name.split("-")[1]), reverse=True) if root.is_dir() else []
+    problems = []
+    for d in dirs:
+        try:
+            meta = json.loads((d / "state.json").read_text())
+            if meta.get("format") != CHECKPOINT_FORMAT:
+                raise ValueError(f"not a {CHECKPOINT_FORMAT} checkpoint")
+            meta["weights"] = load_file(str(d / "weights.safetensors"))
+            meta["best"] = load_file(str(d / "best.safetensors")) if (d / "best.safetensors").exists() else None
+            meta["optimizer"] = torch.load(d / "optimizer.pt", weights_only=True)
+            for p in problems:
+                print(f"vlndist: warning: skipped corrupt checkpoint {p}", flush=True)
+            return d, meta
+        except Exception as e:  # any unreadable file in it: report, fall back to the previous checkpoint
+            problems.append(f"{d}: {type(e).__name__}: {e}")
+    raise FileNotFoundError(f"no readable checkpoint in {root}" + (f" ({'; '.join(problems)})" if problems else ""))
+
+
+def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None = None, quiet: bool = False,
+          resume: bool = False) -> dict:
+    """Train as the config says; returns {split: summary} of the final evaluation. With ``resume``, continue
+    the run in ``out`` from its newest good checkpoint (weights, optimiser, counters, best policy, MLflow run)."""
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     torch.set_num_threads(config.torch_threads)
     torch.manual_seed(config.seed)
@@ -131,43 +204,60 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
         evaluators[split].set_weights(learner.weights(), learner.version)
         return evaluators[split]
 
-    tracker = Tracker(run, config, tracking_uri)
+    resumed = load_checkpoint(run) if resume else None
+    tracker = Tracker(run, config, tracking_uri, run_id=resumed[1]["mlflow_run_id"] if resumed else None)
     say(f"run directory: {run}\ndata: {data_dir}  model: {config.model} "
         f"({sum(p.numel() for p in policy.parameters()):,} parameters)  action space: {env_config.action_space}")
     t0 = time.time()
     best, best_sr, step = None, -1.0, 0
+    if resumed:
+        ckpt, meta = resumed
+        policy.load_state_dict(meta["weights"])
+        learner.optimizer.load_state_dict(meta["optimizer"])
+        learner.version, learner.updates, step = meta["version"], meta["updates"], meta["step"]
+        best, best_sr = meta["best"], meta["best_sr"]
+        worker.episodes_done = meta["episodes"]
+        say(f"resumed from {ckpt} (update {step})")
+        _boundary(worker, config, step)
     worker.set_weights(learner.weights(), learner.version)
+    schedule = [(phase, u) for phase in config.phases for u in range(phase.updates)]
     try:
-        for phase in config.phases:
+        for i, (phase, u) in enumerate(schedule):
+            if i < step:
+                continue  # done before the checkpoint this run resumed from
             dagger = DAggerConfig(beta0=phase.beta0, beta_min=phase.beta_min, schedule="linear",
                                   decay_iterations=max(1, phase.updates))
-            for u in range(phase.updates):
-                if config.time_budget_s and time.time() - t0 > config.time_budget_s:
-                    break
-                beta = dagger.beta_at(u) if phase.algo == "dagger" else 0.0
-                t_roll = time.time()
-                episodes = worker.run(config.batch_episodes, MODE[phase.algo], beta=beta)[: config.batch_episodes]
-                t_learn = time.time()
-                stats = learner.update([e.record for e in episodes], phase.algo)
-                worker.set_weights(learner.weights(), learner.version)
-                step += 1
-                if step % 10 == 0:
-                    stats.update({"rollout/steps_per_s": sum(e.record.steps for e in episodes) / max(1e-9, t_learn - t_roll),
-                                  "rollout/episodes": worker.episodes_done, "env/candidates_dropped": worker.env.dropped_candidates,
-                                  "train/sr": float(np.mean([e.metrics["sr"] for e in episodes]))})
-                    if phase.algo == "dagger":
-                        stats["train/beta"] = beta
-                    tracker.log(stats, step)
-                if step % config.eval_every == 0:
-                    summary, _ = evaluate_split(evaluator(config.select_split))
-                    tracker.log(_eval_metrics(f"eval/{config.select_split}", summary), step)
-                    say(f"[{time.time() - t0:6.0f}s] update {step:5d} {phase.algo:9s} "
-                        f"{config.select_split} SR {summary['sr']:.3f} SPL {summary['spl']:.3f} "
-                        f"nDTW {summary['ndtw']:.3f}")
-                    if summary["sr"] > best_sr:
-                        best_sr, best = summary["sr"], learner.weights()
-                        policy.save(run / "policy", vocab, {"feature_options": feature_options,
-                                                            "env": config.env, "update": step})
+            if config.time_budget_s and time.time() - t0 > config.time_budget_s:
+                break
+            beta = dagger.beta_at(u) if phase.algo == "dagger" else 0.0
+            t_roll = time.time()
+            episodes = worker.run(config.batch_episodes, MODE[phase.algo], beta=beta)[: config.batch_episodes]
+            t_learn = time.time()
+            stats = learner.update([e.record for e in episodes], phase.algo)
+            worker.set_weights(learner.weights(), learner.version)
+            step += 1
+            if step % 10 == 0:
+                stats.update({"rollout/steps_per_s": sum(e.record.steps for e in episodes) / max(1e-9, t_learn - t_roll),
+                              "rollout/episodes": worker.episodes_done, "env/candidates_dropped": worker.env.dropped_candidates,
+                              "train/sr": float(np.mean([e.metrics["sr"] for e in episodes]))})
+                if phase.algo == "dagger":
+                    stats["train/beta"] = beta
+                tracker.log(stats, step)
+            if step % config.eval_every == 0:
+                summary, _ = evaluate_split(evaluator(config.select_split))
+                tracker.log(_eval_metrics(f"eval/{config.select_split}", summary), step)
+                say(f"[{time.time() - t0:6.0f}s] update {step:5d} {phase.algo:9s} "
+                    f"{config.select_split} SR {summary['sr']:.3f} SPL {summary['spl']:.3f} "
+                    f"nDTW {summary['ndtw']:.3f}")
+                if summary["sr"] > best_sr:
+                    best_sr, best = summary["sr"], learner.weights()
+                    policy.save(run / "policy", vocab, {"feature_options": feature_options,
+                                                        "env": config.env, "update": step})
+            if step % config.checkpoint_every == 0:
+                _boundary(worker, config, step)
+                save_checkpoint(run, step, learner, {"best": best, "best_sr": best_sr,
+                                                     "run_id": tracker.run.info.run_id,
+                                                     "episodes": worker.episodes_done})
         if best is None or step % config.eval_every:
             summary, _ = evaluate_split(evaluator(config.select_split))
             if summary["sr"] > best_sr:

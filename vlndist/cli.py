@@ -114,6 +114,13 @@ def _train(args) -> int:
     from learner.config import load_config
     from learner.local import train
 
+    if args.resume:
+        run = Path(args.resume)
+        config = load_config(args.config or run / "config.yaml", args.set or [])
+        train(config, run, tracking_uri=args.tracking_uri, resume=True)
+        return 0
+    if not args.config:
+        raise ValueError("train needs --config FILE (or --resume RUN)")
     config = load_config(args.config, args.set or [])
     train(config, Path(args.out) if args.out else None, tracking_uri=args.tracking_uri)
     return 0
@@ -132,7 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.set_defaults(func=_quickstart)
 
     t = sub.add_parser("train", help="train a policy in one process (configs/*.yaml)", description=_train.__doc__)
-    t.add_argument("--config", required=True, help="an experiment config (YAML), e.g. configs/smoke.yaml")
+    t.add_argument("--config", help="an experiment config (YAML), e.g. configs/smoke.yaml")
+    t.add_argument("--resume", metavar="RUN", help="continue a run directory from its newest good checkpoint")
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value (repeatable)")
     t.add_argument("--out", help="run directory (default: $VLNDIST_RUNS/<name>-<time>, VLNDIST_RUNS=./runs)")
     t.add_argument("--tracking-uri", help="an MLflow tracking URI (default: SQLite in the run directory)")

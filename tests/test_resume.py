@@ -1,0 +1,80 @@
+"""--resume: a training killed with SIGKILL between checkpoints and resumed ends exactly as an uninterrupted
+one (same weights, counters and MLflow run)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+ROOT = Path(__file__).resolve().parents[1]
+SETTINGS = ["phases=[{algo: bc, updates: 6}, {algo: dagger, updates: 6}]", "checkpoint_every=3", "eval_every=6",
+            "time_budget_s=0"]
+
+
+def _train(out: Path, *extra: str, wait: bool = True):
+    cmd = [sys.executable, "-m", "vlndist", "train", *extra]
+    if "--resume" not in extra:
+        cmd += ["--config", str(ROOT / "configs" / "smoke.yaml"), "--out", str(out)]
+        for s in SETTINGS:
+            cmd += ["--set", s]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    if wait:
+        text = proc.communicate(timeout=600)[0].decode()
+        assert proc.returncode == 0, text
+    return proc
+
+
+@pytest.mark.slow
+def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(tmp_path):
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    _train(whole)
+    proc = _train(cut, wait=False)
+    deadline = time.monotonic() + 300
+    while not (cut / "checkpoints" / "step-6").is_dir():  # between the second and later checkpoints
+        assert proc.poll() is None and time.monotonic() < deadline, "no checkpoint appeared"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    _train(cut, "--resume", str(cut))
+    a = load_file(str(whole / "checkpoints" / "step-12" / "weights.safetensors"))
+    b = load_file(str(cut / "checkpoints" / "step-12" / "weights.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    sa = json.loads((whole / "checkpoints" / "step-12" / "state.json").read_text())
+    sb = json.loads((cut / "checkpoints" / "step-12" / "state.json").read_text())
+    assert {k: sa[k] for k in ("step", "version", "updates", "episodes")} == \
+           {k: sb[k] for k in ("step", "version", "updates", "episodes")}
+    assert json.loads((whole / "eval" / "val_seen" / "metrics.json").read_text()) == \
+           json.loads((cut / "eval" / "val_seen" / "metrics.json").read_text())
+    import mlflow
+
+    client = mlflow.tracking.MlflowClient(f"sqlite:///{cut / 'mlflow' / 'mlflow.db'}")
+    runs = client.search_runs([client.get_experiment_by_name("smoke").experiment_id])
+    assert len(runs) == 1 and runs[0].info.status == "FINISHED"  # the resumed training continued its run
+
+
+def test_corrupt_checkpoint_falls_back_to_the_previous_one(tmp_path):
+    from learner.local import load_checkpoint
+
+    root = tmp_path / "run" / "checkpoints"
+    with pytest.raises(FileNotFoundError, match="no readable checkpoint"):
+        load_checkpoint(tmp_path / "run")
+    from safetensors.torch import save_file
+
+    for step in (3, 6):
+        d = root / f"step-{step}"
+        d.mkdir(parents=True)
+        save_file({"w": torch.ones(2) * step}, str(d / "weights.safetensors"))
+        torch.save({"state": {}, "param_groups": []}, d / "optimizer.pt")
+        (d / "state.json").write_text(json.dumps({"format": "vlndist-checkpoint-1", "step": step}))
+    (root / "step-6" / "weights.safetensors").write_bytes(b"truncated")
+    d, meta = load_checkpoint(tmp_path / "run")
+    assert d.name == "step-3" and meta["step"] == 3 and torch.equal(meta["weights"]["w"], torch.ones(2) * 3)
