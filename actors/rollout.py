@@ -69,17 +69,22 @@ class RolloutWorker:
         self.torch_rng = torch.Generator().manual_seed(int(self.rng.integers(2**62)))
         self.worker_id = worker_id
         self.obs = None
+        self.lang, self.state, self.teacher_only, self._stale = None, None, False, False
         # the language cache is as wide as the split's longest instruction (not the vocabulary's cap)
         self.width = max(1, int((self.env.ep_tokens != 0).sum(axis=1).max()))
         self.steps_done = 0
         self.episodes_done = 0
 
     def set_weights(self, state_dict: dict, version: int) -> None:
+        """New weights; the cached instructions are re-encoded with them, so every decision is made by one
+        policy version (recurrent states of episodes in flight are kept, as R2D2 keeps a stored state)."""
         self.policy.load_state_dict(state_dict)
         self.version = version
+        if self.lang is not None:
+            self._encode(np.arange(self.env.B), reset_state=False)
 
     # --- language and state per slot ------------------------------------------------------------------
-    def _encode(self, slots: np.ndarray) -> None:
+    def _encode(self, slots: np.ndarray, reset_state: bool = True) -> None:
         if self.teacher_only:
             self._stale = True  # re-encoded on the next run that uses the policy
             return
@@ -98,6 +103,8 @@ class RolloutWorker:
                 self.lang.tokens[idx], self.lang.mask[idx], self.lang.summary[idx] = toks, mask, lang.summary
                 for k, v in extra.items():
                     self.lang.extra[k][idx] = v
+            if not reset_state:
+                return
             init = self.policy.initial_state(self.lang)
             rows = torch.zeros(self.env.B, dtype=torch.bool)
             rows[torch.from_numpy(slots)] = True

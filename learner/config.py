@@ -16,7 +16,7 @@ import yaml
 
 from vlndist.env.config import EnvConfig
 
-ALGOS = ("bc", "dagger", "reinforce")
+ALGOS = ("bc", "dagger", "reinforce", "sac")
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
 
@@ -62,6 +62,10 @@ class TrainConfig:
     seed: int = 0
     torch_threads: int = 2
     ablate: str = "none"  # "language": instructions replaced by padding; "vision": features by zeros
+    replay_capacity: int = 200_000  # SAC-discrete: steps kept in the recurrent replay
+    demo_episodes: int = 0  # SAC-discrete: teacher episodes put in the demonstration store (RECED / R2D3)
+    demo_ratio: float = 0.0  # ... and their share of each sampled batch
+    sac_tau: float = 0.005
 
     def __post_init__(self):
         EnvConfig.from_kwargs(**self.env)  # validates the env options, naming a bad one

@@ -7,6 +7,8 @@ optimiser step of the named algorithm's loss (:mod:`vlndist.algos`).
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 
@@ -18,13 +20,14 @@ from vlndist.env.config import EnvConfig
 from vlndist.models import InputBuilder, Policy
 from vlndist.replay import EpisodeRecord, resimulate
 
-ALGOS = ("bc", "dagger", "reinforce")
+ALGOS = ("bc", "dagger", "reinforce", "sac")
 
 
 class Learner:
     def __init__(self, policy: Policy, data: DataDir, split: str, env_config: EnvConfig, vocab,
                  features: FeatureStore, batch_episodes: int, lr: float = 1e-4, grad_clip: float = 2.0,
-                 reinforce: "algos.REINFORCEConfig | None" = None, ablate: str = "none"):
+                 reinforce: "algos.REINFORCEConfig | None" = None, ablate: str = "none",
+                 sac: "algos.SACDiscreteConfig | None" = None):
         self.policy = policy
         env = BatchEnv(data, split, batch_episodes, env_config, vocab=vocab, autoreset=False)
         self.env = env
@@ -34,6 +37,11 @@ class Learner:
         self.optimizer = torch.optim.AdamW(policy.parameters(), lr=lr, weight_decay=0.0)
         self.grad_clip = grad_clip
         self.reinforce = reinforce or algos.REINFORCEConfig()
+        # SAC-discrete: a target copy of the policy (its Q heads give the TD targets) and the temperature
+        self.sac = sac or algos.SACDiscreteConfig()
+        self.target = copy.deepcopy(policy).eval().requires_grad_(False)
+        self.log_alpha = algos.init_log_alpha(self.sac)
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=lr)
         self.version = 0
         self.updates = 0
 
@@ -44,12 +52,28 @@ class Learner:
         obs = {k: np.stack([o[k][:n] for o in steps], axis=1) for k in steps[0]}
         valid = np.ascontiguousarray(valid.T)
         x = self.inputs(obs)
-        tokens = torch.from_numpy(self.env.ep_tokens[np.asarray(ids)]).long()
-        tokens = tokens[:, : max(1, int((tokens != 0).sum(1).max()))]
-        lang = self.policy.encode_language(tokens, (tokens != 0).sum(1).clamp(min=1))
+        lang = self._language(records, self.policy)
         valid_t = torch.from_numpy(valid)
         out = self.policy.evaluate(lang, x, valid_t)
         return out, x, valid_t
+
+    def _language(self, records, policy):
+        tokens = torch.from_numpy(self.env.ep_tokens[np.asarray([r.episode for r in records])]).long()
+        tokens = tokens[:, : max(1, int((tokens != 0).sum(1).max()))]
+        return policy.encode_language(tokens, (tokens != 0).sum(1).clamp(min=1))
+
+    def state(self) -> dict:
+        """What a checkpoint needs beyond the weights: optimiser states, the SAC target and temperature."""
+        return {"optimizer": self.optimizer.state_dict(), "alpha_optimizer": self.alpha_optimizer.state_dict(),
+                "log_alpha": self.log_alpha.detach().clone(),
+                "target": {k: v.detach().clone() for k, v in self.target.state_dict().items()}}
+
+    def load_state(self, state: dict) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        self.target.load_state_dict(state["target"])
 
     @staticmethod
     def _pad(episodes, field: str, T: int, dtype) -> torch.Tensor:
@@ -59,8 +83,9 @@ class Learner:
             out[i, : len(v)] = v
         return torch.from_numpy(out)
 
-    def update(self, episodes: list[EpisodeRecord], algo: str) -> dict:
-        """One optimiser step on these episodes with the named algorithm; returns the named losses."""
+    def update(self, episodes: list[EpisodeRecord], algo: str, demo: np.ndarray | None = None) -> dict:
+        """One optimiser step on these episodes with the named algorithm; returns the named losses.
+        ``demo`` (bool per episode): expert demonstrations, for SAC-discrete's demonstration term."""
         if algo not in ALGOS:
             raise ValueError(f"unknown algorithm {algo!r}; expected one of {', '.join(ALGOS)}")
         self.policy.train()
@@ -73,6 +98,14 @@ class Learner:
         elif algo == "dagger":
             labels = self._pad(episodes, "oracle_actions", T, np.int64)
             losses = algos.dagger_loss(out.logits, mask, labels, valid, algos.DAggerConfig())
+        elif algo == "sac":
+            actions = self._pad(episodes, "actions", T, np.int64)
+            rewards = self._pad(episodes, "rewards", T, np.float32)
+            with torch.no_grad():
+                tout = self.target.evaluate(self._language(episodes, self.target), x, valid)
+            demo_t = None if demo is None else torch.as_tensor(np.asarray(demo, dtype=bool))
+            losses = algos.sac_discrete_loss(out.logits, mask, out.q1, out.q2, tout.q1, tout.q2, actions, rewards,
+                                             valid, self.log_alpha, self.sac, demo=demo_t)
         else:
             actions = self._pad(episodes, "actions", T, np.int64)
             rewards = self._pad(episodes, "rewards", T, np.float32)
@@ -91,9 +124,14 @@ class Learner:
             loss = loss + elbo
             stats["train/elbo"] = float(elbo)
         self.optimizer.zero_grad(set_to_none=True)
+        self.alpha_optimizer.zero_grad(set_to_none=True)
         loss.backward()
         stats["train/grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.grad_clip))
         self.optimizer.step()
+        if algo == "sac":
+            if self.sac.learn_alpha:
+                self.alpha_optimizer.step()
+            algos.soft_update(self.target, self.policy, self.sac.tau)
         self.updates += 1
         self.version += 1
         self.policy.eval()

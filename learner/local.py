@@ -9,6 +9,7 @@ unless a tracking URI is given) and ends with the evaluation table of every conf
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -20,7 +21,7 @@ import torch
 from actors.evaluator import evaluate_split
 from actors.rollout import RolloutWorker
 from vlndist import metrics
-from vlndist.algos import REINFORCEConfig
+from vlndist.algos import REINFORCEConfig, SACDiscreteConfig
 from vlndist.algos.dagger import DAggerConfig
 from vlndist.data import DataDir
 from vlndist.data.features import FeatureStore
@@ -28,11 +29,12 @@ from vlndist.data.paths import atomic_write_bytes, cache_dir
 from vlndist.data.tokenizer import Vocabulary
 from vlndist.evaluation import json_summary, write_results
 from vlndist.models import build_policy
+from vlndist.replay import RecurrentReplay
 
 from .config import TrainConfig
 from .learner import Learner
 
-MODE = {"bc": "teacher", "dagger": "dagger", "reinforce": "sample"}
+MODE = {"bc": "teacher", "dagger": "dagger", "reinforce": "sample", "sac": "sample"}
 
 
 def resolve_data(config: TrainConfig) -> Path:
@@ -132,7 +134,9 @@ def save_checkpoint(run: Path, step: int, learner: Learner, state: dict, keep: i
     save_file({k: v.contiguous() for k, v in learner.weights().items()}, str(tmp / "weights.safetensors"))
     if state.get("best") is not None:
         save_file({k: v.contiguous() for k, v in state["best"].items()}, str(tmp / "best.safetensors"))
-    torch.save(learner.optimizer.state_dict(), tmp / "optimizer.pt")
+    torch.save(learner.state(), tmp / "optimizer.pt")
+    if state.get("replay") is not None:  # the replay snapshot taken at the same update
+        state["replay"].save_snapshot(tmp / "replay.msgpack")
     meta = {"format": CHECKPOINT_FORMAT, "step": step, "version": learner.version, "updates": learner.updates,
             "best_sr": state["best_sr"], "mlflow_run_id": state["run_id"], "episodes": state["episodes"]}
     (tmp / "state.json").write_text(json.dumps(meta))
@@ -161,6 +165,10 @@ def load_checkpoint(run: Path) -> tuple[Path, dict]:
             meta["weights"] = load_file(str(d / "weights.safetensors"))
             meta["best"] = load_file(str(d / "best.safetensors")) if (d / "best.safetensors").exists() else None
             meta["optimizer"] = torch.load(d / "optimizer.pt", weights_only=True)
+            meta["replay"] = None
+            if (d / "replay.msgpack").exists():
+                meta["replay"] = RecurrentReplay(1)
+                meta["replay"].load_snapshot(d / "replay.msgpack")
             for p in problems:
                 print(f"vlndist: warning: skipped corrupt checkpoint {p}", flush=True)
             return d, meta
@@ -193,7 +201,10 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
                            ablate=config.ablate)
     learner = Learner(policy, data, config.train_split, env_config.replace(shuffle=True), vocab, features,
                       config.batch_episodes, lr=config.lr, grad_clip=config.grad_clip,
-                      reinforce=REINFORCEConfig(gamma=config.gamma, ent_coef=config.entropy), ablate=config.ablate)
+                      reinforce=REINFORCEConfig(gamma=config.gamma, ent_coef=config.entropy), ablate=config.ablate,
+                      sac=SACDiscreteConfig(gamma=config.gamma, tau=config.sac_tau,
+                                            demo_coef=1.0 if config.demo_episodes else 0.0))
+    replay = None
     eval_config = env_config.replace(full_metrics=True, shuffle=False)
     evaluators: dict[str, RolloutWorker] = {}
 
@@ -213,11 +224,13 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
     if resumed:
         ckpt, meta = resumed
         policy.load_state_dict(meta["weights"])
-        learner.optimizer.load_state_dict(meta["optimizer"])
+        learner.load_state(meta["optimizer"])
+        replay = meta["replay"]
         learner.version, learner.updates, step = meta["version"], meta["updates"], meta["step"]
         best, best_sr = meta["best"], meta["best_sr"]
         worker.episodes_done = meta["episodes"]
         say(f"resumed from {ckpt} (update {step})")
+        worker.set_weights(learner.weights(), learner.version)
         _boundary(worker, config, step)
     worker.set_weights(learner.weights(), learner.version)
     schedule = [(phase, u) for phase in config.phases for u in range(phase.updates)]
@@ -233,7 +246,19 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
             t_roll = time.time()
             episodes = worker.run(config.batch_episodes, MODE[phase.algo], beta=beta)[: config.batch_episodes]
             t_learn = time.time()
-            stats = learner.update([e.record for e in episodes], phase.algo)
+            if phase.algo == "sac":
+                if replay is None:
+                    replay = RecurrentReplay(config.replay_capacity, demo_capacity_steps=config.replay_capacity,
+                                             demo_ratio=config.demo_ratio if config.demo_episodes else 0.0,
+                                             seed=config.seed)
+                    for demo in worker.run(config.demo_episodes, "teacher") if config.demo_episodes else []:
+                        replay.add(dataclasses.replace(demo.record, is_demo=True))
+                replay.extend([e.record for e in episodes])
+                batch = replay.sample_episodes(config.batch_episodes)
+                stats = learner.update(batch.records, "sac", demo=batch.is_demo)
+                stats["replay/size"] = replay.size.steps
+            else:
+                stats = learner.update([e.record for e in episodes], phase.algo)
             worker.set_weights(learner.weights(), learner.version)
             step += 1
             if step % 10 == 0:
@@ -257,7 +282,7 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
                 _boundary(worker, config, step)
                 save_checkpoint(run, step, learner, {"best": best, "best_sr": best_sr,
                                                      "run_id": tracker.run.info.run_id,
-                                                     "episodes": worker.episodes_done})
+                                                     "episodes": worker.episodes_done, "replay": replay})
         if best is None or step % config.eval_every:
             summary, _ = evaluate_split(evaluator(config.select_split))
             if summary["sr"] > best_sr:

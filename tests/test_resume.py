@@ -1,5 +1,5 @@
 """--resume: a training killed with SIGKILL between checkpoints and resumed ends exactly as an uninterrupted
-one (same weights, counters and MLflow run)."""
+one (same weights, counters, replay contents and MLflow run), through BC, DAgger and SAC-discrete phases."""
 
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ import torch
 from safetensors.torch import load_file
 
 ROOT = Path(__file__).resolve().parents[1]
-SETTINGS = ["phases=[{algo: bc, updates: 6}, {algo: dagger, updates: 6}]", "checkpoint_every=3", "eval_every=6",
-            "time_budget_s=0"]
+SETTINGS = ["phases=[{algo: bc, updates: 3}, {algo: dagger, updates: 3}, {algo: sac, updates: 6}]",
+            "demo_episodes=8", "demo_ratio=0.25", "checkpoint_every=3", "eval_every=6", "time_budget_s=0"]
 
 
 def _train(out: Path, *extra: str, wait: bool = True):
@@ -39,7 +39,7 @@ def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(tmp_path):
     _train(whole)
     proc = _train(cut, wait=False)
     deadline = time.monotonic() + 300
-    while not (cut / "checkpoints" / "step-6").is_dir():  # between the second and later checkpoints
+    while not (cut / "checkpoints" / "step-9").is_dir():  # after a checkpoint holding a replay snapshot
         assert proc.poll() is None and time.monotonic() < deadline, "no checkpoint appeared"
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
@@ -52,6 +52,13 @@ def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(tmp_path):
     sb = json.loads((cut / "checkpoints" / "step-12" / "state.json").read_text())
     assert {k: sa[k] for k in ("step", "version", "updates", "episodes")} == \
            {k: sb[k] for k in ("step", "version", "updates", "episodes")}
+    from vlndist.replay import RecurrentReplay
+
+    ra, rb = RecurrentReplay(1), RecurrentReplay(1)
+    ra.load_snapshot(whole / "checkpoints" / "step-12" / "replay.msgpack")
+    rb.load_snapshot(cut / "checkpoints" / "step-12" / "replay.msgpack")
+    assert ra.size == rb.size and ra.size.demo_episodes == 8
+    assert list(ra.records()) == list(rb.records()) and list(ra.records(demo=True)) == list(rb.records(demo=True))
     assert json.loads((whole / "eval" / "val_seen" / "metrics.json").read_text()) == \
            json.loads((cut / "eval" / "val_seen" / "metrics.json").read_text())
     import mlflow
