@@ -40,8 +40,12 @@ def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(tmp_path):
     proc = _train(cut, wait=False)
     deadline = time.monotonic() + 300
     while not (cut / "checkpoints" / "step-9").is_dir():  # after a checkpoint holding a replay snapshot
-        assert proc.poll() is None and time.monotonic() < deadline, "no checkpoint appeared"
-        time.sleep(0.05)
+        assert time.monotonic() < deadline, "no checkpoint appeared"
+        try:  # wait on the process itself between looks (it must not end before the checkpoint)
+            proc.wait(timeout=0.05)
+            raise AssertionError(f"training ended before its checkpoint: {proc.stdout.read().decode()[-2000:]}")
+        except subprocess.TimeoutExpired:
+            pass
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     _train(cut, "--resume", str(cut))
