@@ -41,6 +41,7 @@ class TrainConfig:
     name: str = "run"
     data: str = "synthetic"  # a data directory, or "synthetic" (generated under VLNDIST_CACHE)
     synthetic_seed: int = 0
+    synthetic: dict = field(default_factory=dict)  # SynthConfig fields of the generated world (default world: {})
     train_split: str = "train"
     select_split: str = "val_seen"
     eval_splits: list = field(default_factory=lambda: ["val_seen", "val_unseen"])
@@ -48,6 +49,7 @@ class TrainConfig:
     model: str = "tree_transformer"
     model_config: dict = field(default_factory=dict)
     feature_dim: int = 256
+    feature_vocab: str = "train"  # objects -> feature index: "train" (vocabulary of the train scans) or "hash"
     envs: int = 32
     batch_episodes: int = 32
     lr: float = 3e-4
@@ -66,18 +68,57 @@ class TrainConfig:
     demo_episodes: int = 0  # SAC-discrete: teacher episodes put in the demonstration store (RECED / R2D3)
     demo_ratio: float = 0.0  # ... and their share of each sampled batch
     sac_tau: float = 0.005
+    register_model: str = ""  # MLflow registry: register the selected policy under this name ("" = do not)
+    register_alias: str = "champion"  # ... and point this alias at the new version
+    # --- distributed training on Ray (learner/distributed.py); ignored by local mode ---------------------
+    workers: int = 2  # rollout worker actors
+    worker_cpus: float = 1.0  # CPUs Ray reserves per rollout worker (fractions allowed)
+    worker_threads: int = 1  # torch threads per rollout worker and evaluator
+    evaluator_cpus: float = 1.0  # CPUs Ray reserves per evaluator actor
+    fragment_episodes: int = 0  # finished episodes per worker message; 0: ceil(batch_episodes / workers)
+    max_policy_lag: int = 2  # fragments acted by a policy more than this many versions old are dropped
+    max_worker_failures: int = 10  # rollout worker / replay server failures tolerated before the run stops
 
     def __post_init__(self):
         EnvConfig.from_kwargs(**self.env)  # validates the env options, naming a bad one
+        self.synth_config  # validates the synthetic world's options
         self.phases = [p if isinstance(p, Phase) else Phase(**p) for p in self.phases]
         for name in ("envs", "batch_episodes", "eval_every", "checkpoint_every", "feature_dim", "torch_threads"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"config {name}={v!r} is invalid: expected an int >= 1")
+        if self.feature_vocab not in ("train", "hash"):
+            raise ValueError(f"config feature_vocab={self.feature_vocab!r} is invalid: expected train or hash")
+        for name in ("workers", "worker_threads"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"config {name}={v!r} is invalid: expected an int >= 1")
+        for name in ("fragment_episodes", "max_policy_lag", "max_worker_failures"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"config {name}={v!r} is invalid: expected an int >= 0")
+        for name in ("worker_cpus", "evaluator_cpus"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
+                raise ValueError(f"config {name}={v!r} is invalid: expected a positive number of CPUs")
         if self.ablate not in ("none", "language", "vision"):
             raise ValueError(f"config ablate={self.ablate!r} is invalid: expected none, language or vision")
         if not (isinstance(self.lr, (int, float)) and self.lr > 0):
             raise ValueError(f"config lr={self.lr!r} is invalid: expected a positive number")
+
+    @property
+    def synth_config(self):
+        import dataclasses
+
+        from vlndist.data.synth import SynthConfig
+
+        if not isinstance(self.synthetic, dict):
+            raise ValueError(f"config synthetic={self.synthetic!r} is invalid: expected a mapping of SynthConfig fields")
+        known = {f.name for f in dataclasses.fields(SynthConfig)}
+        unknown = sorted(set(self.synthetic) - known)
+        if unknown:
+            raise ValueError(f"config synthetic.{unknown[0]} is unknown; known: {', '.join(sorted(known))}")
+        return SynthConfig(**self.synthetic)
 
     @property
     def env_config(self) -> EnvConfig:

@@ -24,8 +24,8 @@ from vlndist import metrics
 from vlndist.algos import REINFORCEConfig, SACDiscreteConfig
 from vlndist.algos.dagger import DAggerConfig
 from vlndist.data import DataDir
-from vlndist.data.features import FeatureStore
-from vlndist.data.paths import atomic_write_bytes, cache_dir
+from vlndist.data.features import FeatureStore, object_vocabulary
+from vlndist.data.paths import atomic_write_bytes, bytes_digest, cache_dir
 from vlndist.data.tokenizer import Vocabulary
 from vlndist.evaluation import json_summary, write_results
 from vlndist.models import build_policy
@@ -46,10 +46,23 @@ def resolve_data(config: TrainConfig) -> Path:
         return path
     from vlndist.data.synth import generate_world
 
-    path = cache_dir("worlds") / f"synthetic-seed{config.synthetic_seed}"
+    name = f"synthetic-seed{config.synthetic_seed}"
+    if config.synthetic:  # a non-default world: its own directory, named by its options
+        name += "-" + bytes_digest(json.dumps(config.synthetic, sort_keys=True).encode())[:12]
+    path = cache_dir("worlds") / name
     if not (path / "world.json").is_file():
-        generate_world(path, seed=config.synthetic_seed, overwrite=True)
+        generate_world(path, config.synth_config, seed=config.synthetic_seed, overwrite=True)
     return path
+
+
+def object_feature_options(config: TrainConfig, data: DataDir) -> dict:
+    """Options of the ``objects`` feature back-end: its size and, unless hashing, the token vocabulary of
+    the training split's houses (saved with the policy, so other data directories map tokens the same way)."""
+    options = {"dim": config.feature_dim}
+    if config.feature_vocab == "train":
+        scans = sorted({e.scan for e in data.episodes(config.train_split)})
+        options["vocab"] = object_vocabulary(data.root / "objects", scans, config.feature_dim)
+    return options
 
 
 def default_run_dir(config: TrainConfig) -> Path:
@@ -92,6 +105,23 @@ class Tracker:
 
     def artifact(self, path: Path, sub: str | None = None) -> None:
         self.mlflow.log_artifact(str(path), sub)
+
+    def log_policy(self, run_dir: Path, register: str = "", alias: str = "") -> str:
+        """The selected policy (``RUN/policy``) as an MLflow models-from-code pyfunc (weights: the safetensors
+        artifact, so loading runs no pickled code); registered as ``register`` with ``alias`` when asked.
+        Returns the model URI."""
+        from vlndist.serve import mlflow_model
+
+        info = self.mlflow.pyfunc.log_model(
+            name="policy", python_model=mlflow_model.__file__,
+            artifacts={"policy": str(run_dir / "policy"), "config": str(run_dir / "config.yaml")},
+            pip_requirements=["vlndist"], registered_model_name=register or None)
+        if register:
+            version = info.registered_model_version
+            if alias:
+                self.mlflow.MlflowClient().set_registered_model_alias(register, alias, version)
+            return f"models:/{register}@{alias}" if alias else f"models:/{register}/{version}"
+        return info.model_uri
 
     def end(self, status: str = "FINISHED") -> None:
         self.mlflow.end_run(status=status)
@@ -193,7 +223,7 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
     atomic_write_bytes(run / "config.yaml", __import__("yaml").safe_dump(cfg_dict, sort_keys=False).encode())
     vocab = Vocabulary.build(e.instruction for e in data.episodes(config.train_split))
     vocab.save(run / "vocab.json")
-    feature_options = {"dim": config.feature_dim}
+    feature_options = object_feature_options(config, data)
     features = FeatureStore.open(data_dir, "objects", **feature_options)
     policy = build_policy(config.model, config.model_config, len(vocab), features.dim)
     worker = RolloutWorker(data_dir, config.train_split, config.envs, env_config.replace(shuffle=True),
@@ -302,6 +332,8 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
             tracker.artifact(d / "metrics.json", f"eval/{split}")
         tracker.artifact(run / "config.yaml")
         tracker.artifact(run / "vocab.json")
+        model_uri = tracker.log_policy(run, config.register_model, config.register_alias)
+        atomic_write_bytes(run / "model_uri.txt", (model_uri + "\n").encode())
         rows = [(split, s) for split, s in results.items()]
         say(f"\n== {config.name}: best policy (selected on {config.select_split}), {step} updates, "
             f"{time.time() - t0:.0f} s")

@@ -146,6 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--tracking-uri", help="an MLflow tracking URI (default: SQLite in the run directory)")
     t.set_defaults(func=_train)
 
+    from .serve.cli import add_serve_parser
+
+    add_serve_parser(sub)
     d = sub.add_parser("data", help="validate, generate and describe R2R-format data directories")
     dsub = d.add_subparsers(dest="data_command", metavar="ACTION", required=True)
     c = dsub.add_parser("check", help="validate a data directory and print its counts")

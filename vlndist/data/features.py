@@ -4,7 +4,9 @@ Observations carry ids; models gather features here (DESIGN principle 1). Back-e
 
 - ``objects``: computed from REVERIE object annotations (``objects/{scan}_{viewpoint}.json``): per view a
   bag of object-name tokens, each weighted by its box area as a fraction of the 640x480 image, hashed into
-  D buckets (or mapped through a given token vocabulary). Names such as ``bath#cabinet`` are split at ``#``;
+  D buckets (or mapped through a given token vocabulary, :func:`object_vocabulary`); a token's summed area
+  ``a`` is stored as ``log(1 + 100 a)`` (a box of 1% of the image -> 0.69, the whole image -> 4.6), so the
+  many small boxes are not a hundred times weaker than the angle features a model adds them to. Names such as ``bath#cabinet`` are split at ``#``;
   ``room_prefix`` says whether the room word is kept as its own token (``"token"``), dropped (``"drop"``),
   or the whole name kept as one token (``"join"``).
 - ``tsv``: the R2R TSV (``scanId, viewpointId, image_w, image_h, vfov, features``; base64 float32 (36, 2048)).
@@ -35,7 +37,8 @@ from .scan import Scan
 
 BACKENDS = ("objects", "tsv", "hdf5")
 ROOM_PREFIX = ("token", "drop", "join")
-_CACHE_VERSION = 1
+_CACHE_VERSION = 2
+AREA_SCALE = 100.0  # a token's summed box area a (fraction of the image) is stored as log(1 + 100 a)
 
 
 def object_tokens(name: str, room_prefix: str = "token") -> list[str]:
@@ -48,6 +51,27 @@ def object_tokens(name: str, room_prefix: str = "token") -> list[str]:
     if room_prefix == "drop" and len(parts) > 1:
         return [parts[-1]]
     return parts
+
+
+def object_vocabulary(objects_dir: Path, scans: Iterable[str], dim: int, room_prefix: str = "token",
+                      min_count: int = 1) -> dict[str, int]:
+    """Token -> feature index for the ``objects`` back-end, built from the object files of ``scans`` only
+    (the training houses): the ``dim - 1`` most frequent tokens seen at least ``min_count`` times, ties
+    broken alphabetically; index ``dim - 1`` is left as the unknown bucket. Unlike hashing, no two known
+    tokens share an index (hashing 65 synthetic tokens into 128 buckets puts 9 pairs together, e.g.
+    towel / treadmill)."""
+    objects_dir, wanted = Path(objects_dir), set(scans)
+    counts: dict[str, int] = {}
+    for f in sorted(objects_dir.glob("*.json")):
+        scan, vp = _split_key(f.stem, f)
+        if scan not in wanted:
+            continue
+        data = _read_json(f)
+        for obj in (data.get(vp) or {}).values() if isinstance(data, dict) else ():
+            for t in object_tokens(str(obj.get("name", "")) if isinstance(obj, dict) else "", room_prefix):
+                counts[t] = counts.get(t, 0) + 1
+    ranked = sorted((t for t, c in counts.items() if c >= min_count), key=lambda t: (-counts[t], t))
+    return {t: i for i, t in enumerate(ranked[: dim - 1])}
 
 
 def token_bucket(token: str, dim: int) -> int:
@@ -142,6 +166,8 @@ class FeatureStore:
             raise ValueError(f"room_prefix must be one of {ROOM_PREFIX}, got {room_prefix!r}")
         if not objects_dir.is_dir():
             raise DataError(objects_dir, "no objects/ folder: the objects feature back-end needs REVERIE annotations")
+        if vocab is not None and any(not 0 <= int(i) < dim - 1 for i in vocab.values()):
+            raise ValueError(f"object vocabulary indices must lie in 0..{dim - 2} (index {dim - 1} is the unknown bucket)")
         files = sorted(objects_dir.glob("*.json"))
         if not files:
             raise DataError(objects_dir, "no object annotation files")
@@ -175,6 +201,7 @@ class FeatureStore:
                                 out[r, int(ix), b] += w
                     except (KeyError, TypeError, ValueError, IndexError) as e:
                         raise DataError(f, f"bad object annotation: {e}", f"{scan}_{vp} object {oid}") from None
+            np.log1p(AREA_SCALE * out, out=out)
 
         array = _cached_array(base, (len(files), NUM_VIEWS, dim), fill, keys)
         return cls(array, keys, str(objects_dir), "objects")

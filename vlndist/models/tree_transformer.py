@@ -50,6 +50,7 @@ class TreeTransformerConfig:
     cross_layers: int = 2
     ffn: int = 256
     dropout: float = 0.0
+    feature_dropout: float = 0.0  # dropout on the raw view features while training (R2R-EnvDrop's feature dropout)
     max_depth: int = 64
     max_positions: int = 512
     max_words: int = 128
@@ -68,6 +69,8 @@ class TreeTransformerConfig:
             raise ValueError(f"TreeTransformerConfig.history must be 'tree' or 'sequence', got {self.history!r}")
         if self.language_update not in ("cls", "all"):
             raise ValueError(f"TreeTransformerConfig.language_update must be 'cls' or 'all', got {self.language_update!r}")
+        if not 0.0 <= self.feature_dropout < 1.0:
+            raise ValueError(f"TreeTransformerConfig.feature_dropout must be in [0, 1), got {self.feature_dropout!r}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"TreeTransformerConfig.dropout must be in [0, 1), got {self.dropout!r}")
 
@@ -158,8 +161,10 @@ class TreeTransformer(Policy):
         self.word = nn.Embedding(vocab_size, h, padding_idx=0)
         self.word_pos = nn.Embedding(c.max_words, h)
         self.lang_layers = nn.ModuleList(_Block(h, c.heads, c.ffn, c.dropout, cross=False) for _ in range(c.language_layers))
-        self.feat = nn.Linear(feature_dim, h)
-        self.angle = nn.Linear(4 * ANGLE_TILE, h)
+        # LXMERT's visual input encoder: features and orientation are projected and layer-normalised apart,
+        # then added, so neither drowns the other whatever the scale of the features
+        self.feat = nn.Sequential(nn.Linear(feature_dim, h), nn.LayerNorm(h))
+        self.angle = nn.Sequential(nn.Linear(4 * ANGLE_TILE, h), nn.LayerNorm(h))
         self.pano_query = nn.Linear(h, h)
         self.kind = nn.Embedding(3, h)  # tree node, candidate leaf, the current node
         # only what the configuration uses exists, so "every parameter gets a gradient" holds per variant
@@ -195,13 +200,14 @@ class TreeTransformer(Policy):
         c = self.config
         B, N = x.tree_parent.shape
         # the current panorama, attention-pooled with the pointer node as query, goes into the pointer node
-        pano = self.feat(x.pano) + self._angle(x.view_angle)
-        nodes = self.feat(x.node_feat) + self._angle(x.node_angle) + self.kind.weight[0]
+        fd = lambda f: F.dropout(f, c.feature_dropout, self.training) if c.feature_dropout else f  # noqa: E731
+        pano = self.feat(fd(x.pano)) + self._angle(x.view_angle)
+        nodes = self.feat(fd(x.node_feat)) + self._angle(x.node_angle) + self.kind.weight[0]
         cur = F.one_hot(x.pointer, N).to(nodes.dtype)[..., None]
         q = self.pano_query(torch.einsum("bnh,bn->bh", nodes, cur[..., 0]))
         att = torch.softmax(torch.einsum("bh,bvh->bv", q, pano) / pano.shape[-1] ** 0.5, dim=-1)
         nodes = nodes + cur * (torch.einsum("bv,bvh->bh", att, pano)[:, None] + self.kind.weight[2])
-        cand = self.feat(x.cand_feat) + self._angle(x.cand_angle) + self.kind.weight[1]
+        cand = self.feat(fd(x.cand_feat)) + self._angle(x.cand_angle) + self.kind.weight[1]
         cand = torch.where(x.stop_mask[..., None], self.stop.expand_as(cand), cand)
         cand_depth = torch.gather(x.tree_depth, 1, x.cand_node) + 1
         if c.history == "sequence":
