@@ -33,6 +33,15 @@ from vlndist.replay import RecurrentReplay
 
 from .config import TrainConfig
 from .learner import Learner
+from .progress import Progress
+
+
+class _Null:
+    def write(self, text):
+        pass
+
+    def flush(self):
+        pass
 
 MODE = {"bc": "teacher", "dagger": "dagger", "reinforce": "sample", "sac": "sample"}
 
@@ -264,6 +273,7 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
         _boundary(worker, config, step)
     worker.set_weights(learner.weights(), learner.version)
     schedule = [(phase, u) for phase in config.phases for u in range(phase.updates)]
+    progress = Progress(len(schedule), config.time_budget_s, stream=_Null() if quiet else None)
     try:
         for i, (phase, u) in enumerate(schedule):
             if i < step:
@@ -291,6 +301,8 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
                 stats = learner.update([e.record for e in episodes], phase.algo)
             worker.set_weights(learner.weights(), learner.version)
             step += 1
+            progress.update(step, phase.algo, **{k.split("/")[-1]: v for k, v in stats.items()
+                                                if k.endswith(("_loss", "_accuracy"))})
             if step % 10 == 0:
                 stats.update({"rollout/steps_per_s": sum(e.record.steps for e in episodes) / max(1e-9, t_learn - t_roll),
                               "rollout/episodes": worker.episodes_done, "env/candidates_dropped": worker.env.dropped_candidates,
@@ -304,6 +316,7 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
                 say(f"[{time.time() - t0:6.0f}s] update {step:5d} {phase.algo:9s} "
                     f"{config.select_split} SR {summary['sr']:.3f} SPL {summary['spl']:.3f} "
                     f"nDTW {summary['ndtw']:.3f}")
+                progress.figures[f"{config.select_split}_sr"] = summary["sr"]
                 if summary["sr"] > best_sr:
                     best_sr, best = summary["sr"], learner.weights()
                     policy.save(run / "policy", vocab, {"feature_options": feature_options,
@@ -313,6 +326,7 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
                 save_checkpoint(run, step, learner, {"best": best, "best_sr": best_sr,
                                                      "run_id": tracker.run.info.run_id,
                                                      "episodes": worker.episodes_done, "replay": replay})
+        progress.close()
         if best is None or step % config.eval_every:
             summary, _ = evaluate_split(evaluator(config.select_split))
             if summary["sr"] > best_sr:

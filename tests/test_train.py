@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "smoke"
-    config = load_config(ROOT / "configs" / "smoke.yaml", ["time_budget_s=60"])
+    config = load_config(ROOT / "configs" / "smoke.yaml", ["time_budget_s=0", "register_model=smoke-policy"])
     results = train(config, out, quiet=True)
     return out, results
 
@@ -52,6 +52,44 @@ def test_mlflow_holds_one_finished_run_with_fixed_metric_names(smoke_run):
     assert len(runs) == 1 and runs[0].info.status == "FINISHED"
     keys = set(runs[0].data.metrics)
     assert {"eval/val_seen/sr", "eval/val_seen/spl", "train/reinforce_loss", "train/grad_norm", "rollout/steps_per_s"} <= keys
+
+
+def test_selected_policy_is_a_registered_pyfunc_model_that_runs_episodes(smoke_run):
+    import mlflow
+
+    from vlndist.data import DataDir
+    from vlndist.serve.loading import load_engine
+
+    out, _ = smoke_run
+    uri = (out / "model_uri.txt").read_text().strip()
+    assert uri == "models:/smoke-policy@champion"
+    mlflow.set_tracking_uri(f"sqlite:///{out / 'mlflow' / 'mlflow.db'}")
+    model = mlflow.pyfunc.load_model(uri)
+    data = DataDir(__import__("yaml").safe_load((out / "config.yaml").read_text())["data"])
+    ep = data.episodes("val_seen")[0]
+    [answer] = model.predict([{"scan": ep.scan, "viewpoint": ep.path[0], "heading": ep.heading,
+                               "instruction": ep.instruction}])
+    assert answer["trajectory"][0] == ep.path[0] and answer["steps"] >= 1
+    # the same weights as the run's policy/: the HTTP server loads the registered model to the same fingerprint
+    assert load_engine(model_uri=uri).fingerprint == load_engine(checkpoint=str(out)).fingerprint
+    # no pickle in the logged model: the weights are the safetensors artifact
+    local = Path(mlflow.artifacts.download_artifacts(uri))
+    assert (local / "artifacts" / "policy" / "weights.safetensors").is_file()
+    assert not list(local.rglob("*.pkl"))
+
+
+def test_progress_bar_shows_updates_and_figures():
+    import io
+
+    from learner.progress import Progress
+
+    buf = io.StringIO()
+    p = Progress(100, stream=buf, every=50)
+    for i in range(1, 101):
+        p.update(i, "bc", bc_loss=1.0 / i)
+    lines = buf.getvalue().splitlines()
+    assert len(lines) == 2 and lines[0].startswith("[" + "#" * 12 + "." * 12 + "] 50/100 bc bc_loss 0.020")
+    assert "100/100" in lines[1] and "eta    0s" in lines[1]
 
 
 def test_bad_config_values_are_named(tmp_path):
