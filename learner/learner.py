@@ -113,7 +113,7 @@ class Learner:
             losses = algos.reinforce_loss(out.logits, mask, out.value, actions, rewards, valid, self.reinforce,
                                           behaviour_logp=behaviour)
         loss = losses["loss"]
-        stats = {f"train/{algo}_{k}": float(v) for k, v in losses.items()}
+        stats = {f"train/{algo}_{k}": float(v.detach() if torch.is_tensor(v) else v) for k, v in losses.items()}
         if hasattr(self.policy, "elbo_terms") and getattr(self.policy.config, "elbo_weight", 0):
             # the AVAST ELBO (Eq. 16) as an auxiliary loss on the taken actions
             actions = self._pad(episodes, "actions", T, np.int64)
