@@ -86,6 +86,9 @@ class Tracker:
         import mlflow
 
         self.mlflow = mlflow
+        # mlflow.set_tracking_uri also sets MLFLOW_TRACKING_URI; end() puts it back, so a second training
+        # in the same process does not log into this run's store
+        self._env_uri = os.environ.get("MLFLOW_TRACKING_URI")
         uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{run_dir / 'mlflow' / 'mlflow.db'}"
         (run_dir / "mlflow").mkdir(parents=True, exist_ok=True)
         mlflow.set_tracking_uri(uri)
@@ -134,6 +137,10 @@ class Tracker:
 
     def end(self, status: str = "FINISHED") -> None:
         self.mlflow.end_run(status=status)
+        if self._env_uri is None:
+            os.environ.pop("MLFLOW_TRACKING_URI", None)
+        else:
+            os.environ["MLFLOW_TRACKING_URI"] = self._env_uri
 
 
 def _eval_metrics(prefix: str, summary: dict) -> dict:

@@ -110,19 +110,27 @@ def _quickstart(args) -> int:
 
 
 def _train(args) -> int:
-    """Train a policy locally (one process) as a config says; prints the evaluation table at the end."""
+    """Train a policy as a config says: in one process, or on a Ray cluster with --address (auto, ray://HOST:PORT);
+    prints the evaluation table at the end."""
     from learner.config import load_config
-    from learner.local import train
 
+    if args.address:
+        from learner.distributed import train_distributed
+
+        def run(config, out, resume=False):
+            return train_distributed(config, out, tracking_uri=args.tracking_uri, address=args.address, resume=resume)
+    else:
+        from learner.local import train
+
+        def run(config, out, resume=False):
+            return train(config, out, tracking_uri=args.tracking_uri, resume=resume)
     if args.resume:
-        run = Path(args.resume)
-        config = load_config(args.config or run / "config.yaml", args.set or [])
-        train(config, run, tracking_uri=args.tracking_uri, resume=True)
+        run_dir = Path(args.resume)
+        run(load_config(args.config or run_dir / "config.yaml", args.set or []), run_dir, resume=True)
         return 0
     if not args.config:
         raise ValueError("train needs --config FILE (or --resume RUN)")
-    config = load_config(args.config, args.set or [])
-    train(config, Path(args.out) if args.out else None, tracking_uri=args.tracking_uri)
+    run(load_config(args.config, args.set or []), Path(args.out) if args.out else None)
     return 0
 
 
@@ -138,12 +146,13 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--split", default="val_unseen")
     q.set_defaults(func=_quickstart)
 
-    t = sub.add_parser("train", help="train a policy in one process (configs/*.yaml)", description=_train.__doc__)
+    t = sub.add_parser("train", help="train a policy (configs/*.yaml), in one process or on Ray", description=_train.__doc__)
     t.add_argument("--config", help="an experiment config (YAML), e.g. configs/smoke.yaml")
     t.add_argument("--resume", metavar="RUN", help="continue a run directory from its newest good checkpoint")
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value (repeatable)")
     t.add_argument("--out", help="run directory (default: $VLNDIST_RUNS/<name>-<time>, VLNDIST_RUNS=./runs)")
     t.add_argument("--tracking-uri", help="an MLflow tracking URI (default: SQLite in the run directory)")
+    t.add_argument("--address", help="train on a Ray cluster: auto, or ray://HOST:PORT (default: one process)")
     t.set_defaults(func=_train)
 
     from .serve.cli import add_serve_parser
