@@ -263,6 +263,7 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
 
     resumed = load_checkpoint(run) if resume else None
     tracker = Tracker(run, config, tracking_uri, run_id=resumed[1]["mlflow_run_id"] if resumed else None)
+    atomic_write_bytes(run / "mlflow_run_id.txt", (tracker.run.info.run_id + "\n").encode())
     say(f"run directory: {run}\ndata: {data_dir}  model: {config.model} "
         f"({sum(p.numel() for p in policy.parameters()):,} parameters)  action space: {env_config.action_space}")
     t0 = time.time()
@@ -318,7 +319,7 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
                     stats["train/beta"] = beta
                 tracker.log(stats, step)
             if step % config.eval_every == 0:
-                summary, _ = evaluate_split(evaluator(config.select_split))
+                summary, _ = evaluate_split(evaluator(config.select_split), config.eval_limit)
                 tracker.log(_eval_metrics(f"eval/{config.select_split}", summary), step)
                 say(f"[{time.time() - t0:6.0f}s] update {step:5d} {phase.algo:9s} "
                     f"{config.select_split} SR {summary['sr']:.3f} SPL {summary['spl']:.3f} "
@@ -335,7 +336,7 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
                                                      "episodes": worker.episodes_done, "replay": replay})
         progress.close()
         if best is None or step % config.eval_every:
-            summary, _ = evaluate_split(evaluator(config.select_split))
+            summary, _ = evaluate_split(evaluator(config.select_split), config.eval_limit)
             if summary["sr"] > best_sr:
                 best_sr, best = summary["sr"], learner.weights()
                 policy.save(run / "policy", vocab, {"feature_options": feature_options, "env": config.env,

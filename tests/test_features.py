@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from vlndist.data import DataDir, DataError
-from vlndist.data.features import FeatureStore, object_tokens, token_bucket
+from vlndist.data.features import AREA_SCALE, FeatureStore, object_tokens, object_vocabulary, token_bucket
 
 
 def write_objects(root, boxes_by_vp):
@@ -37,13 +37,28 @@ def test_objects_backend_weights_by_box_area(tiny):
     f = store.get("tiny", "a")
     assert f.shape == (36, 64) and f.dtype == np.float32
     s, b, c = token_bucket("sofa", 64), token_bucket("bath", 64), token_bucket("cabinet", 64)
-    assert f[0, s] == pytest.approx(0.25)  # a quarter of the image
-    assert f[13, s] == pytest.approx(0.01)
-    assert f[13, b] == pytest.approx(1.0 + (0.01 if b == s else 0)) and f[13, c] >= 1.0
+    value = lambda area: np.log1p(AREA_SCALE * area)  # noqa: E731
+    assert f[0, s] == pytest.approx(value(0.25), rel=1e-6)  # a quarter of the image
+    assert f[13, s] == pytest.approx(value(0.01), rel=1e-6)
+    assert f[13, b] == pytest.approx(value(1.0 + (0.01 if b == s else 0)), rel=1e-6) and f[13, c] >= value(1.0) - 1e-5
     assert store.gather(scan, [scan.index["b"]]).sum() == 0
     # cached: the second open memory-maps the same file
     again = FeatureStore.open(tiny, "objects", dim=64)
     assert isinstance(again.array, np.memmap) and np.array_equal(again.get("tiny", "a"), f)
+
+
+def test_objects_vocabulary_from_train_scans_has_no_collisions_and_an_unknown_bucket(tiny):
+    sofa = {"name": "sofa", "visible_pos": [0], "bbox2d": [[0, 0, 320, 240]]}
+    cab = {"name": "bath#cabinet", "visible_pos": [13], "bbox2d": [[0, 0, 640, 480]]}
+    write_objects(tiny, {v: ({"1": sofa, "2": cab} if v == "a" else {"1": sofa}) for v in "abcde"})
+    vocab = object_vocabulary(tiny / "objects", ["tiny"], dim=3)
+    assert vocab == {"sofa": 0, "bath": 1}  # most frequent first, capped at dim - 1; "cabinet" left out
+    assert object_vocabulary(tiny / "objects", ["other"], dim=8) == {}  # only the named scans count
+    f = FeatureStore.open(tiny, "objects", dim=3, vocab=vocab).get("tiny", "a")
+    assert f[0, 0] == pytest.approx(np.log1p(AREA_SCALE * 0.25), rel=1e-6)
+    assert f[13, 1] == pytest.approx(np.log1p(AREA_SCALE), rel=1e-6) and f[13, 2] == f[13, 1]  # cabinet: unknown
+    with pytest.raises(ValueError, match="unknown bucket"):
+        FeatureStore.open(tiny, "objects", dim=3, vocab={"sofa": 2})
 
 
 def test_objects_backend_missing_viewpoint_and_bad_record(tiny):

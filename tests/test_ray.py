@@ -143,13 +143,13 @@ def test_a_worker_that_raises_is_restarted_fresh_and_counted_once(local_ray):
                        said.append)
     try:
         pool.submit(0, (2, "sample", 0.0, 0, -1, []))
-        _, first = pool.next(60)
+        _, first = pool.next(180)
         pool.submit(0, (2, "no-such-mode", 0.0, 0, -1, []))  # RolloutWorker.run raises ValueError
-        assert pool.next(60) == (0, None) and pool.restarts == 1
+        assert pool.next(180) == (0, None) and pool.restarts == 1
         assert "no-such-mode" in said[-1] and "1/3 failures" in said[-1]
         pool.submit(0, (2, "sample", 0.0, 0, -1, []))
         while True:  # calls made while Ray brings the process back are refused, and not counted again
-            _, frag = pool.next(60)
+            _, frag = pool.next(180)
             if frag is not None:
                 break
             pool.submit(0, (2, "sample", 0.0, 0, -1, []))

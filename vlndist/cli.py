@@ -155,8 +155,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--address", help="train on a Ray cluster: auto, or ray://HOST:PORT (default: one process)")
     t.set_defaults(func=_train)
 
+    from .evaluate import add_eval_parser
     from .serve.cli import add_serve_parser
 
+    add_eval_parser(sub)
     add_serve_parser(sub)
     d = sub.add_parser("data", help="validate, generate and describe R2R-format data directories")
     dsub = d.add_subparsers(dest="data_command", metavar="ACTION", required=True)
