@@ -1,22 +1,25 @@
-# The README's main job (once training meets its targets): a Tree-Transformer on the synthetic world in
-# the tree action space, behaviour cloning with the teacher, then DAgger, then REINFORCE with Tree-nDTW.
+# The README's main job: a Tree-Transformer on the synthetic world in the tree action space, behaviour
+# cloning with the teacher, then DAgger (student forcing labelled by the DAgger oracle). The world has 64
+# training houses (the default world's 16 are too few for the policy to generalise to unseen houses).
 name: quickstart
 data: synthetic
 synthetic_seed: 0
+synthetic: {train_houses: 64, val_seen_paths_per_house: 2}
 train_split: train
 select_split: val_seen
 eval_splits: [val_seen, val_unseen]
 env: {action_space: tree, tree_k: 5, reward: tree_ndtw, max_steps: 15}
 model: tree_transformer
-model_config: {hidden: 64, heads: 4, language_layers: 1, cross_layers: 2, ffn: 128}
+model_config: {hidden: 64, heads: 4, language_layers: 1, cross_layers: 2, ffn: 128, feature_dropout: 0.2}
 feature_dim: 128
 envs: 32
 batch_episodes: 32
-lr: 0.0005
+lr: 0.001
 phases:
-  - {algo: bc, updates: 600}
-  - {algo: dagger, updates: 400, beta0: 0.5, beta_min: 0.0}
-  - {algo: reinforce, updates: 200}
-eval_every: 100
-time_budget_s: 840
+  - {algo: bc, updates: 400}
+  - {algo: dagger, updates: 600, beta0: 0.5, beta_min: 0.0}
+eval_every: 200
+eval_limit: 192
+checkpoint_every: 500
+time_budget_s: 780
 seed: 0

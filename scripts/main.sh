@@ -1,7 +1,19 @@
 #!/usr/bin/env bash
-# The main job: set up, then generate the synthetic world and evaluate the reference agents on it.
+# The main job: set up, then train the quickstart Tree-Transformer on the synthetic world (generated on first
+# use under $VLNDIST_CACHE), end to end in about 15 minutes on 2 CPU cores, and print its evaluation table
+# beside the reference agents' floors on the same val_unseen. Extra arguments go to `vlndist train`
+# (e.g. --set time_budget_s=120 for a short look).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 . .venv/bin/activate
-exec vlndist quickstart "$@"
+run="${VLNDIST_RUNS:-runs}/quickstart-$(date +%Y%m%d-%H%M%S)"
+vlndist train --config configs/quickstart.yaml --out "$run" "$@"
+data="$(python -c "import sys, yaml; print(yaml.safe_load(open(sys.argv[1]))['data'])" "$run/config.yaml")"
+echo
+echo "== reference agents on the same val_unseen (floors: random walk, rule-based follower)"
+for agent in random rules; do
+  vlndist baseline --data "$data" --split val_unseen --agent "$agent" | sed -n "1p;3,4p"
+done
+echo
+echo "run directory: $run  (vlndist eval --checkpoint $run --split val_unseen; vlndist serve --checkpoint $run)"
