@@ -24,22 +24,14 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from vlndist import metrics
-from vlndist.algos import REINFORCEConfig, SACDiscreteConfig
 from vlndist.algos.dagger import DAggerConfig
-from vlndist.data import DataDir
-from vlndist.data.features import FeatureStore
 from vlndist.data.paths import atomic_write_bytes
-from vlndist.data.tokenizer import Vocabulary
 from vlndist.evaluation import json_summary, write_results
-from vlndist.models import build_policy
 
 from .config import TrainConfig
-from .learner import Learner
-from .local import (MODE, Tracker, _eval_metrics, default_run_dir, load_checkpoint, object_feature_options,
-                    resolve_data, save_checkpoint)
+from .local import MODE, Tracker, _eval_metrics, default_run_dir, load_checkpoint, prepare_run, save_checkpoint
 
 STALL_S = float(os.environ.get("VLNDIST_STALL_S", "600"))  # no fragment for this long: the run stops
 
@@ -376,24 +368,10 @@ class _Driver:
                                    replay_actor_name, rollout_actor_name)
 
         config, say, run = self.config, self.say, self.run_dir
-        torch.set_num_threads(config.torch_threads)
-        torch.manual_seed(config.seed)
-        run.mkdir(parents=True, exist_ok=True)
-        data_dir = resolve_data(config)
-        data = DataDir(data_dir)
-        env_config = config.env_config
-        cfg_dict = {**config.to_dict(), "data": str(data_dir)}
-        atomic_write_bytes(run / "config.yaml", __import__("yaml").safe_dump(cfg_dict, sort_keys=False).encode())
-        vocab = Vocabulary.build(e.instruction for e in data.episodes(config.train_split))
-        vocab.save(run / "vocab.json")
-        feature_options = object_feature_options(config, data)
-        features = FeatureStore.open(data_dir, "objects", **feature_options)  # builds the cache before the actors
-        policy = build_policy(config.model, config.model_config, len(vocab), features.dim)
-        learner = Learner(policy, data, config.train_split, env_config.replace(shuffle=True), vocab, features,
-                          config.batch_episodes, lr=config.lr, grad_clip=config.grad_clip,
-                          reinforce=REINFORCEConfig(gamma=config.gamma, ent_coef=config.entropy), ablate=config.ablate,
-                          sac=SACDiscreteConfig(gamma=config.gamma, tau=config.sac_tau,
-                                                demo_coef=1.0 if config.demo_episodes else 0.0))
+        setup = prepare_run(config, run)  # builds the feature cache before the actors start
+        data_dir, data, env_config = setup.data_dir, setup.data, setup.env_config
+        vocab, feature_options, features = setup.vocab, setup.feature_options, setup.features
+        policy, learner = setup.policy, setup.learner
         data_args = (str(data_dir), config.data, config.synthetic_seed)
         self._check_resources(ray)
         generation = {}

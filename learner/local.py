@@ -223,11 +223,24 @@ def load_checkpoint(run: Path) -> tuple[Path, dict]:
     raise FileNotFoundError(f"no readable checkpoint in {root}" + (f" ({'; '.join(problems)})" if problems else ""))
 
 
-def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None = None, quiet: bool = False,
-          resume: bool = False) -> dict:
-    """Train as the config says; returns {split: summary} of the final evaluation. With ``resume``, continue
-    the run in ``out`` from its newest good checkpoint (weights, optimiser, counters, best policy, MLflow run)."""
-    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+@dataclasses.dataclass
+class RunSetup:
+    """What a training needs before its loop, the same in local and Ray mode (:func:`prepare_run`)."""
+
+    run: Path
+    data_dir: Path
+    data: DataDir
+    env_config: object
+    vocab: Vocabulary
+    feature_options: dict
+    features: FeatureStore
+    policy: object
+    learner: Learner
+
+
+def prepare_run(config: TrainConfig, out: Path | None) -> RunSetup:
+    """Seeds torch, creates the run directory with its resolved config.yaml and vocab.json, opens the data
+    and features (generating the synthetic world on first use) and builds the policy and the Learner."""
     torch.set_num_threads(config.torch_threads)
     torch.manual_seed(config.seed)
     run = Path(out).resolve() if out else default_run_dir(config)
@@ -242,14 +255,26 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
     feature_options = object_feature_options(config, data)
     features = FeatureStore.open(data_dir, "objects", **feature_options)
     policy = build_policy(config.model, config.model_config, len(vocab), features.dim)
-    worker = RolloutWorker(data_dir, config.train_split, config.envs, env_config.replace(shuffle=True),
-                           config.model, config.model_config, vocab, feature_options, seed=config.seed,
-                           ablate=config.ablate)
     learner = Learner(policy, data, config.train_split, env_config.replace(shuffle=True), vocab, features,
                       config.batch_episodes, lr=config.lr, grad_clip=config.grad_clip,
                       reinforce=REINFORCEConfig(gamma=config.gamma, ent_coef=config.entropy), ablate=config.ablate,
                       sac=SACDiscreteConfig(gamma=config.gamma, tau=config.sac_tau,
                                             demo_coef=1.0 if config.demo_episodes else 0.0))
+    return RunSetup(run, data_dir, data, env_config, vocab, feature_options, features, policy, learner)
+
+
+def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None = None, quiet: bool = False,
+          resume: bool = False) -> dict:
+    """Train as the config says; returns {split: summary} of the final evaluation. With ``resume``, continue
+    the run in ``out`` from its newest good checkpoint (weights, optimiser, counters, best policy, MLflow run)."""
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+    setup = prepare_run(config, out)
+    run, data_dir, data, env_config = setup.run, setup.data_dir, setup.data, setup.env_config
+    vocab, feature_options, features = setup.vocab, setup.feature_options, setup.features
+    policy, learner = setup.policy, setup.learner
+    worker = RolloutWorker(data_dir, config.train_split, config.envs, env_config.replace(shuffle=True),
+                           config.model, config.model_config, vocab, feature_options, seed=config.seed,
+                           ablate=config.ablate)
     replay = None
     eval_config = env_config.replace(full_metrics=True, shuffle=False)
     evaluators: dict[str, RolloutWorker] = {}
