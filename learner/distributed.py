@@ -28,10 +28,10 @@ import numpy as np
 from vlndist import metrics
 from vlndist.algos.dagger import DAggerConfig
 from vlndist.data.paths import atomic_write_bytes
-from vlndist.evaluation import json_summary, write_results
 
 from .config import TrainConfig
-from .local import MODE, Tracker, _eval_metrics, default_run_dir, load_checkpoint, prepare_run, save_checkpoint
+from .local import (MODE, Tracker, _eval_metrics, default_run_dir, load_checkpoint, prepare_run, record_evaluation,
+                    save_checkpoint)
 
 STALL_S = float(os.environ.get("VLNDIST_STALL_S", "600"))  # no fragment for this long: the run stops
 
@@ -369,8 +369,8 @@ class _Driver:
 
         config, say, run = self.config, self.say, self.run_dir
         setup = prepare_run(config, run)  # builds the feature cache before the actors start
-        data_dir, data, env_config = setup.data_dir, setup.data, setup.env_config
-        vocab, feature_options, features = setup.vocab, setup.feature_options, setup.features
+        data_dir, env_config = setup.data_dir, setup.env_config
+        vocab, feature_options = setup.vocab, setup.feature_options
         policy, learner = setup.policy, setup.learner
         data_args = (str(data_dir), config.data, config.synthetic_seed)
         self._check_resources(ray)
@@ -481,12 +481,7 @@ class _Driver:
             for split in config.eval_splits:
                 summary, trajectories = evaluate(split, learner.version, best_ref)
                 results[split] = summary
-                d = run / "eval" / split
-                d.mkdir(parents=True, exist_ok=True)
-                atomic_write_bytes(d / "metrics.json", json_summary(summary).encode())
-                write_results(d / "results.json", trajectories)
-                tracker.log(_eval_metrics(f"eval/{split}", summary), step)
-                tracker.artifact(d / "metrics.json", f"eval/{split}")
+                record_evaluation(run, split, summary, trajectories, tracker, step)
             tracker.log(self._counters(pool, counters), step)
             tracker.artifact(run / "config.yaml")
             tracker.artifact(run / "vocab.json")

@@ -149,6 +149,16 @@ def _eval_metrics(prefix: str, summary: dict) -> dict:
     return {f"{prefix}/{k}": summary.get(k) for k in keys}
 
 
+def record_evaluation(run: Path, split: str, summary: dict, trajectories: dict, tracker: Tracker, step: int) -> None:
+    """A final evaluation: RUN/eval/<split>/metrics.json and results.json, its metrics and artifact in MLflow."""
+    d = run / "eval" / split
+    d.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(d / "metrics.json", json_summary(summary).encode())
+    write_results(d / "results.json", trajectories)
+    tracker.log(_eval_metrics(f"eval/{split}", summary), step)
+    tracker.artifact(d / "metrics.json", f"eval/{split}")
+
+
 CHECKPOINT_FORMAT = "vlndist-checkpoint-1"
 
 
@@ -269,8 +279,8 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
     the run in ``out`` from its newest good checkpoint (weights, optimiser, counters, best policy, MLflow run)."""
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     setup = prepare_run(config, out)
-    run, data_dir, data, env_config = setup.run, setup.data_dir, setup.data, setup.env_config
-    vocab, feature_options, features = setup.vocab, setup.feature_options, setup.features
+    run, data_dir, env_config = setup.run, setup.data_dir, setup.env_config
+    vocab, feature_options = setup.vocab, setup.feature_options
     policy, learner = setup.policy, setup.learner
     worker = RolloutWorker(data_dir, config.train_split, config.envs, env_config.replace(shuffle=True),
                            config.model, config.model_config, vocab, feature_options, seed=config.seed,
@@ -371,12 +381,7 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
         for split in config.eval_splits:
             summary, trajectories = evaluate_split(evaluator(split))
             results[split] = summary
-            d = run / "eval" / split
-            d.mkdir(parents=True, exist_ok=True)
-            atomic_write_bytes(d / "metrics.json", json_summary(summary).encode())
-            write_results(d / "results.json", trajectories)
-            tracker.log(_eval_metrics(f"eval/{split}", summary), step)
-            tracker.artifact(d / "metrics.json", f"eval/{split}")
+            record_evaluation(run, split, summary, trajectories, tracker, step)
         tracker.artifact(run / "config.yaml")
         tracker.artifact(run / "vocab.json")
         model_uri = tracker.log_policy(run, config.register_model, config.register_alias)

@@ -427,18 +427,9 @@ def _add_arguments(e: argparse.ArgumentParser) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m vlndist.evaluate ...``: the eval subcommand alone, with the CLI's error handling."""
-    from .data import DataError
+    from .cli import main as cli_main
 
-    p = argparse.ArgumentParser(prog="vlndist eval", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    _add_arguments(p)
-    args = p.parse_args(argv)
-    try:
-        return args.func(args)
-    except (DataError, FileNotFoundError, KeyError, ValueError) as e:
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
-        print(f"vlndist: error: {msg}", file=sys.stderr)
-        return 2
+    return cli_main(["eval", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
