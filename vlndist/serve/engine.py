@@ -95,6 +95,20 @@ def _cat_state(states: list):
     raise TypeError(f"cannot batch recurrent state of type {type(first).__name__}")
 
 
+def _pad_language(lang: Language, width: int) -> Language:
+    """One cached row (lead 1) padded along the word axis to ``width``: zeros, mask False; ``extra``
+    tensors of shape (1, words, ...) (at least 3 dims, dim 1 the row's word axis) are padded the same way."""
+    n = lang.tokens.shape[1]
+    if n == width:
+        return lang
+
+    def pad(t: torch.Tensor, value=0, min_dim: int = 3) -> torch.Tensor:
+        if t.dim() < min_dim or t.shape[1] != n:
+            return t
+        return torch.cat([t, torch.full((t.shape[0], width - n, *t.shape[2:]), value, dtype=t.dtype)], 1)
+    return Language(pad(lang.tokens), pad(lang.mask, False, 2), lang.summary, {k: pad(v) for k, v in lang.extra.items()})
+
+
 def _row_state(state, i: int):
     if state is None:
         return None
@@ -210,6 +224,11 @@ class Engine:
         langs = [self._lang[k] for k in keys]
         while len(self._lang) > self._lang_cap:
             self._lang.popitem(last=False)
+        width = max(x.tokens.shape[1] for x in langs)
+        if any(x.tokens.shape[1] != width for x in langs):
+            # rows encoded in different batches can have different (batch-trimmed) lengths: pad them to the
+            # widest with masked-out positions (a mismatch here was a 500 under concurrent /v1/act load)
+            langs = [_pad_language(x, width) for x in langs]
         return Language(torch.cat([x.tokens for x in langs]), torch.cat([x.mask for x in langs]),
                         torch.cat([x.summary for x in langs]),
                         {n: torch.cat([x.extra[n] for x in langs]) for n in langs[0].extra})
