@@ -250,6 +250,33 @@ def test_engine_batched_forward_equals_single_rows(run_dir, world, episode):
     assert engine.metrics.batch.counts[engine.metrics.batch.buckets.index(4)] >= 1  # a batch of 3 was counted
 
 
+@pytest.mark.parametrize("space", ["tree", "panoramic"])
+def test_act_continuing_a_kept_env_equals_replaying_the_state(run_dir, world, episode, space):
+    """/v1/act keeps each episode's env between calls (LRU); a call whose env is gone (another replica's state,
+    an eviction) replays the decisions instead. Both give the same answers, step by step."""
+    import asyncio
+
+    from vlndist.serve.schemas import ActRequest
+
+    async def play(engine, forget: bool):
+        decide = lambda d: asyncio.sleep(0, engine.decide([d])[0])  # noqa: E731
+        req = ActRequest(instruction=episode.instruction, scan=episode.scan, viewpoint=episode.start,
+                         heading=episode.heading, action_space=space)
+        answer, payload, out = None, None, []
+        while True:
+            answer, payload = await engine.act(req if payload is None else ActRequest(), payload, decide)
+            out.append((answer["viewpoint"], answer["action"], [round(p, 5) for p in answer["probabilities"]]))
+            if payload is None:
+                return out, len(engine._live)
+            if forget:
+                engine._live.clear()
+
+    kept, n_kept = asyncio.run(play(Engine.load(run_dir / "policy", world), forget=False))
+    replayed, _ = asyncio.run(play(Engine.load(run_dir / "policy", world), forget=True))
+    assert kept == replayed and len(kept) >= 2
+    assert n_kept == 0  # the finished episode's env is not kept
+
+
 def test_concurrent_acts_are_batched(server, episode):
     before = server.call("GET", "/metrics").text
     with ThreadPoolExecutor(8) as pool:

@@ -169,10 +169,21 @@ def _finite(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
+def _episode_key(payload: dict) -> bytes:
+    """Digest of what determines a graph episode's env position: start, space, budget and decisions so far
+    (the instruction and recurrent state do not move the agent)."""
+    head = f"{payload['scan']}|{payload['start']}|{payload['h']!r}|{payload['sp']}|{payload['ms']}|"
+    return hashlib.blake2b((head + ",".join(map(str, payload["a"]))).encode(), digest_size=16).digest()
+
+
 class Engine:
     def __init__(self, policy, vocab, meta: dict, data_dir, fingerprint: str, info: dict | None = None,
-                 language_cache: int = 4096):
+                 language_cache: int = 4096, live_episodes: int = 512):
+        """``live_episodes``: how many /v1/act episodes keep their env between calls (LRU); a state whose env
+        is not kept (another replica's, or evicted) is replayed from its decisions, with the same result."""
         self.policy = policy.eval()
+        self._live: OrderedDict = OrderedDict()
+        self.live_episodes = live_episodes
         self.vocab, self.meta, self.fingerprint = vocab, meta, fingerprint
         self.info = dict(info or {})
         self.data = DataDir(data_dir)
@@ -362,11 +373,14 @@ class Engine:
         try:
             config = self.env_config(payload["sp"], int(payload["ms"]))
             tokens = self._fixed(payload["tok"])
-            env = self.start(payload["scan"], payload["start"], payload["h"], config)
-            for a in payload["a"]:
-                _, _, done, _ = env.step(np.array([int(a)], dtype=np.int64))
-                if done[0]:
-                    raise ValueError("the episode of this state is over")
+            key = _episode_key(payload)
+            env = self._live.pop(key, None)  # this replica answered the previous call: continue its env
+            if env is None:  # another replica did, or it was evicted: replay the decisions (deterministic)
+                env = self.start(payload["scan"], payload["start"], payload["h"], config)
+                for a in payload["a"]:
+                    _, _, done, _ = env.step(np.array([int(a)], dtype=np.int64))
+                    if done[0]:
+                        raise ValueError("the episode of this state is over")
             state = self._unpack_state(payload.get("rs"), tokens)
         except ApiError:
             raise
@@ -386,6 +400,11 @@ class Engine:
                   "viewpoint": here, "candidates": cands, "probabilities": [c["probability"] for c in cands],
                   "step": step, "done": done, "model": self.model_info()}
         new = None if done else {**payload, "a": payload["a"] + [action], "rs": pack_state(res.state)}
+        if new is not None:  # step now, so the next call of this episode finds the env where it will be
+            env.step(np.array([action], dtype=np.int64))
+            self._live[_episode_key(new)] = env
+            while len(self._live) > self.live_episodes:
+                self._live.popitem(last=False)
         return answer, new
 
     def _fixed(self, ids) -> np.ndarray:
