@@ -79,15 +79,20 @@ class Fragment:
     meta: dict = field(default_factory=dict)
 
 
+def _worker_here(spec: dict, threads: int, data: tuple) -> RolloutWorker:
+    """The RolloutWorker of an actor process: its torch threads, and the data dir made present on this node."""
+    torch.set_num_threads(threads)
+    spec = dict(spec)
+    if data[0]:
+        spec["data_dir"] = ensure_data(*data)
+    return RolloutWorker(**spec)
+
+
 class RolloutActor:
     """A :class:`RolloutWorker` in a Ray actor. ``spec`` holds the worker's keyword arguments."""
 
     def __init__(self, spec: dict, threads: int = 1, data: tuple = ("", "synthetic", 0)):
-        torch.set_num_threads(threads)
-        spec = dict(spec)
-        if data[0]:
-            spec["data_dir"] = ensure_data(*data)
-        self.worker = RolloutWorker(**spec)
+        self.worker = _worker_here(spec, threads, data)
         self.index = spec.get("worker_id", 0)
         self.incarnation = uuid.uuid4().hex[:12]
         self.calls = 0
@@ -116,11 +121,7 @@ class EvaluatorActor:
     """Greedy evaluation of one split (:func:`evaluate_split`) with published weights."""
 
     def __init__(self, spec: dict, threads: int = 1, data: tuple = ("", "synthetic", 0)):
-        torch.set_num_threads(threads)
-        spec = dict(spec)
-        if data[0]:
-            spec["data_dir"] = ensure_data(*data)
-        self.worker = RolloutWorker(**spec)
+        self.worker = _worker_here(spec, threads, data)
 
     def evaluate(self, version: int, weights: list) -> tuple[dict, dict]:
         """(summary, instr_id -> trajectory); ``weights`` is ``[ObjectRef]`` of a state dict."""

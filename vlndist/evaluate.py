@@ -27,7 +27,6 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -107,7 +106,7 @@ def resolve_source(checkpoint: str | None = None, model_uri: str | None = None, 
     """Exactly one of ``checkpoint`` (a run directory) / ``model_uri`` (an MLflow model URI). ``data``
     overrides the data directory the run's ``config.yaml`` names; with a model URI whose artifacts carry no
     config it is required."""
-    from .serve.loading import _config_data, _policy_dir
+    from .serve.loading import _config_data, _policy_dir, download_model
 
     if (checkpoint is None) == (model_uri is None):
         raise ValueError("give exactly one of --checkpoint RUN or --model-uri URI")
@@ -123,11 +122,7 @@ def resolve_source(checkpoint: str | None = None, model_uri: str | None = None, 
     else:
         import mlflow
 
-        dst = download_dir or tempfile.mkdtemp(prefix="vlndist-eval-model-")
-        try:
-            root = Path(mlflow.artifacts.download_artifacts(artifact_uri=model_uri, dst_path=dst)).resolve()
-        except Exception as e:
-            raise ValueError(f"--model-uri {model_uri}: cannot download the model: {e}") from None
+        root = download_model(model_uri, download_dir)
         policy_dir = _policy_dir(root, f"--model-uri {model_uri}")
         tracking = mlflow.get_tracking_uri()
         run_dir, label = None, model_uri
@@ -295,12 +290,9 @@ def _tree_k(text: str):
     if text == "all":
         return "all"
     try:
-        k = int(text)
-    except ValueError:
+        return _nonneg(text)
+    except argparse.ArgumentTypeError:
         raise argparse.ArgumentTypeError(f"expected an int >= 0 or 'all', got {text!r}") from None
-    if k < 0:
-        raise argparse.ArgumentTypeError(f"expected an int >= 0 or 'all', got {text!r}")
-    return k
 
 
 def _nonneg(text: str) -> int:

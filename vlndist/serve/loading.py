@@ -65,6 +65,18 @@ def _registry_info(uri: str) -> dict:
         return {}
 
 
+def download_model(model_uri: str, download_dir: str | None = None) -> Path:
+    """The artifacts of an MLflow model URI in a local directory (a new temporary one by default); a
+    ValueError naming the URI when they cannot be fetched."""
+    import mlflow
+
+    dst = download_dir or tempfile.mkdtemp(prefix="vlndist-model-")
+    try:
+        return Path(mlflow.artifacts.download_artifacts(artifact_uri=model_uri, dst_path=dst)).resolve()
+    except Exception as e:
+        raise ValueError(f"--model-uri {model_uri}: cannot download the model: {e}") from None
+
+
 def load_engine(checkpoint: str | None = None, model_uri: str | None = None, data: str | None = None,
                 download_dir: str | None = None) -> Engine:
     """An engine for exactly one of ``checkpoint`` / ``model_uri``; ``data`` overrides the run's data dir."""
@@ -76,13 +88,7 @@ def load_engine(checkpoint: str | None = None, model_uri: str | None = None, dat
             raise FileNotFoundError(f"--checkpoint {checkpoint}: no such directory")
         info = {"source": str(root), "run_id": _run_id(root)}
     else:
-        import mlflow
-
-        dst = download_dir or tempfile.mkdtemp(prefix="vlndist-model-")
-        try:
-            root = Path(mlflow.artifacts.download_artifacts(artifact_uri=model_uri, dst_path=dst)).resolve()
-        except Exception as e:
-            raise ValueError(f"--model-uri {model_uri}: cannot download the model: {e}") from None
+        root = download_model(model_uri, download_dir)
         info = {"source": model_uri, **_registry_info(model_uri)}
     policy_dir = _policy_dir(root, checkpoint or model_uri)
     data_dir = Path(data).expanduser() if data else _config_data(policy_dir.parent if policy_dir != root else root)
