@@ -59,8 +59,9 @@ def _describe(error: BaseException) -> str:
 
 class RolloutPool:
     """The rollout worker actors with one ``collect`` call in flight each. A failed call (the actor died
-    or raised) is logged and counted, and the worker gets a new request: Ray has restarted the actor
-    (``max_restarts=-1``), or, when it cannot, the pool makes a new one."""
+    or raised) is logged and counted, and the worker gets a new request: a process that died is restarted by
+    Ray (``max_restarts=-1``), or, when Ray cannot, replaced by a new actor; a worker whose call raised is
+    replaced by a new actor at once."""
 
     def __init__(self, make, n: int, max_failures: int, say):
         self.make, self.say, self.max_failures = make, say, max_failures
@@ -118,22 +119,28 @@ class RolloutPool:
         self._count(i, _describe(error))
         self.restarting[i] = True
         if not isinstance(error, rx.RayActorError):
-            # an exception inside collect: its env and policy state are suspect, so the process is restarted
-            # (Ray re-runs the constructor) rather than asked again
-            ray.kill(self.actors[i], no_restart=False)
+            # an exception inside collect: its env and policy state are suspect, so the worker is replaced by
+            # a new actor (a new handle, so no later call can reach the old process while a kill is in
+            # flight, which an in-place ``ray.kill(no_restart=False)`` allows)
+            self._replace(i)
             return
         if isinstance(error, rx.ActorDiedError):
             self.consecutive[i] += 1
         if self.consecutive[i] >= 2:
             # its process died twice in a row with no fragment between: Ray is not bringing it back (killed
             # with no_restart, restarts exhausted, its node gone), so the pool makes a new actor
-            try:
-                ray.kill(self.actors[i])
-            except Exception:  # noqa: BLE001 - already gone
-                pass
-            self.actors[i] = self.make(i, fresh=True)
-            self.consecutive[i] = 0
-            self.say(f"vlndist: rollout worker {i} replaced by a new actor")
+            self._replace(i)
+
+    def _replace(self, i: int) -> None:
+        import ray
+
+        try:
+            ray.kill(self.actors[i], no_restart=True)
+        except Exception:  # noqa: BLE001 - already gone
+            pass
+        self.actors[i] = self.make(i, fresh=True)
+        self.consecutive[i] = 0
+        self.say(f"vlndist: rollout worker {i} replaced by a new actor")
 
     def shutdown(self) -> None:
         import ray

@@ -146,7 +146,8 @@ def test_a_worker_that_raises_is_restarted_fresh_and_counted_once(local_ray):
         _, first = pool.next(180)
         pool.submit(0, (2, "no-such-mode", 0.0, 0, -1, []))  # RolloutWorker.run raises ValueError
         assert pool.next(180) == (0, None) and pool.restarts == 1
-        assert "no-such-mode" in said[-1] and "1/3 failures" in said[-1]
+        assert any("no-such-mode" in m and "1/3 failures" in m for m in said), said
+        assert "replaced by a new actor" in said[-1]
         pool.submit(0, (2, "sample", 0.0, 0, -1, []))
         while True:  # calls made while Ray brings the process back are refused, and not counted again
             _, frag = pool.next(180)
