@@ -63,6 +63,10 @@ class TrainConfig:
     time_budget_s: float = 0.0  # 0: no limit
     seed: int = 0
     torch_threads: int = 2
+    # where the learner trains: "auto" = the first CUDA GPU torch sees (under Ray, the one given to the job's
+    # entrypoint: `ray job submit --entrypoint-num-gpus 1`), else the CPU; or "cpu", "cuda", "cuda:N".
+    # Rollout workers and evaluators act on CPU either way (small batches, one torch thread each).
+    learner_device: str = "auto"
     ablate: str = "none"  # "language": instructions replaced by padding; "vision": features by zeros
     replay_capacity: int = 200_000  # SAC-discrete: steps kept in the recurrent replay
     demo_episodes: int = 0  # SAC-discrete: teacher episodes put in the demonstration store (RECED / R2D3)
@@ -103,6 +107,10 @@ class TrainConfig:
                 raise ValueError(f"config {name}={v!r} is invalid: expected a positive number of CPUs")
         if self.ablate not in ("none", "language", "vision"):
             raise ValueError(f"config ablate={self.ablate!r} is invalid: expected none, language or vision")
+        if not (isinstance(self.learner_device, str)
+                and re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.learner_device)):
+            raise ValueError(f"config learner_device={self.learner_device!r} is invalid: expected auto, cpu, cuda "
+                             "or cuda:N")
         if not (isinstance(self.lr, (int, float)) and self.lr > 0):
             raise ValueError(f"config lr={self.lr!r} is invalid: expected a positive number")
 

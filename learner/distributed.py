@@ -407,7 +407,7 @@ class _Driver:
         tracker = Tracker(run, config, self.tracking_uri, run_id=resumed[1]["mlflow_run_id"] if resumed else None)
         say(f"run directory: {run}\ndata: {data_dir}  model: {config.model} "
             f"({sum(p.numel() for p in policy.parameters()):,} parameters)  ray: {config.workers} rollout workers x "
-            f"{config.envs} envs, {ray.cluster_resources().get('CPU', 0):g} CPUs in the cluster")
+            f"{config.envs} envs, {ray.cluster_resources().get('CPU', 0):g} CPUs in the cluster, learner on {learner.device}")
         t0 = time.time()
         best, best_sr, step, episodes_done = None, -1.0, 0, 0
         replay_snapshot = None

@@ -23,12 +23,35 @@ from vlndist.replay import EpisodeRecord, resimulate
 ALGOS = ("bc", "dagger", "reinforce", "sac")
 
 
+def resolve_device(name: str = "auto") -> torch.device:
+    """The config's ``learner_device`` as a torch device: "auto" is the first CUDA GPU torch sees (under
+    Ray, the GPU given to the job's entrypoint), else the CPU. Asking for a GPU that is not there is an error
+    saying how to get one."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda":
+        import os
+
+        if not torch.cuda.is_available():
+            raise ValueError(f"config learner_device={name!r}, but torch sees no CUDA GPU (torch {torch.__version__}, "
+                             f"CUDA build {torch.version.cuda}, CUDA_VISIBLE_DEVICES="
+                             f"{os.environ.get('CUDA_VISIBLE_DEVICES', 'unset')}); under Ray give the job's "
+                             "entrypoint one (`ray job submit --entrypoint-num-gpus 1`) or set learner_device=cpu")
+        if (device.index or 0) >= torch.cuda.device_count():
+            raise ValueError(f"config learner_device={name!r}, but torch sees {torch.cuda.device_count()} GPU(s)")
+    return device
+
+
 class Learner:
     def __init__(self, policy: Policy, data: DataDir, split: str, env_config: EnvConfig, vocab,
                  features: FeatureStore, batch_episodes: int, lr: float = 1e-4, grad_clip: float = 2.0,
                  reinforce: "algos.REINFORCEConfig | None" = None, ablate: str = "none",
-                 sac: "algos.SACDiscreteConfig | None" = None):
-        self.policy = policy
+                 sac: "algos.SACDiscreteConfig | None" = None, device: str | torch.device = "cpu"):
+        """``device``: where the policy trains (the inputs are built on the CPU and moved there once per
+        update); :meth:`weights` are always CPU tensors, for rollout workers and checkpoints."""
+        self.device = torch.device(device)
+        self.policy = policy.to(self.device)
         env = BatchEnv(data, split, batch_episodes, env_config, vocab=vocab, autoreset=False)
         self.env = env
         if ablate == "language":
@@ -40,7 +63,8 @@ class Learner:
         # SAC-discrete: a target copy of the policy (its Q heads give the TD targets) and the temperature
         self.sac = sac or algos.SACDiscreteConfig()
         self.target = copy.deepcopy(policy).eval().requires_grad_(False)
-        self.log_alpha = algos.init_log_alpha(self.sac)
+        alpha = algos.init_log_alpha(self.sac)
+        self.log_alpha = torch.nn.Parameter(alpha.detach().to(self.device), requires_grad=alpha.requires_grad)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=lr)
         self.version = 0
         self.updates = 0
@@ -51,22 +75,22 @@ class Learner:
         n = len(records)
         obs = {k: np.stack([o[k][:n] for o in steps], axis=1) for k in steps[0]}
         valid = np.ascontiguousarray(valid.T)
-        x = self.inputs(obs)
+        x = self.inputs(obs).to(self.device)
         lang = self._language(records, self.policy)
-        valid_t = torch.from_numpy(valid)
+        valid_t = torch.from_numpy(valid).to(self.device)
         out = self.policy.evaluate(lang, x, valid_t)
         return out, x, valid_t
 
     def _language(self, records, policy):
-        tokens = torch.from_numpy(self.env.ep_tokens[np.asarray([r.episode for r in records])]).long()
+        tokens = torch.from_numpy(self.env.ep_tokens[np.asarray([r.episode for r in records])]).long().to(self.device)
         tokens = tokens[:, : max(1, int((tokens != 0).sum(1).max()))]
         return policy.encode_language(tokens, (tokens != 0).sum(1).clamp(min=1))
 
     def state(self) -> dict:
         """What a checkpoint needs beyond the weights: optimiser states, the SAC target and temperature."""
         return {"optimizer": self.optimizer.state_dict(), "alpha_optimizer": self.alpha_optimizer.state_dict(),
-                "log_alpha": self.log_alpha.detach().clone(),
-                "target": {k: v.detach().clone() for k, v in self.target.state_dict().items()}}
+                "log_alpha": self.log_alpha.detach().cpu().clone(),
+                "target": _cpu(self.target.state_dict())}
 
     def load_state(self, state: dict) -> None:
         self.optimizer.load_state_dict(state["optimizer"])
@@ -75,13 +99,12 @@ class Learner:
             self.log_alpha.copy_(state["log_alpha"])
         self.target.load_state_dict(state["target"])
 
-    @staticmethod
-    def _pad(episodes, field: str, T: int, dtype) -> torch.Tensor:
+    def _pad(self, episodes, field: str, T: int, dtype) -> torch.Tensor:
         out = np.zeros((len(episodes), T), dtype=dtype)
         for i, e in enumerate(episodes):
             v = getattr(e, field)
             out[i, : len(v)] = v
-        return torch.from_numpy(out)
+        return torch.from_numpy(out).to(self.device)
 
     def update(self, episodes: list[EpisodeRecord], algo: str, demo: np.ndarray | None = None) -> dict:
         """One optimiser step on these episodes with the named algorithm; returns the named losses.
@@ -103,7 +126,7 @@ class Learner:
             rewards = self._pad(episodes, "rewards", T, np.float32)
             with torch.no_grad():
                 tout = self.target.evaluate(self._language(episodes, self.target), x, valid)
-            demo_t = None if demo is None else torch.as_tensor(np.asarray(demo, dtype=bool))
+            demo_t = None if demo is None else torch.as_tensor(np.array(demo, dtype=bool), device=self.device)
             losses = algos.sac_discrete_loss(out.logits, mask, out.q1, out.q2, tout.q1, tout.q2, actions, rewards,
                                              valid, self.log_alpha, self.sac, demo=demo_t)
         else:
@@ -138,4 +161,9 @@ class Learner:
         return stats
 
     def weights(self) -> dict:
-        return {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
+        """The policy's state dict as CPU tensors (copies)."""
+        return _cpu(self.policy.state_dict())
+
+
+def _cpu(state: dict) -> dict:
+    return {k: v.detach().to("cpu", copy=True) for k, v in state.items()}

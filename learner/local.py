@@ -32,7 +32,7 @@ from vlndist.models import build_policy
 from vlndist.replay import RecurrentReplay
 
 from .config import TrainConfig
-from .learner import Learner
+from .learner import Learner, resolve_device
 from .progress import Progress
 
 
@@ -72,6 +72,15 @@ def object_feature_options(config: TrainConfig, data: DataDir) -> dict:
         scans = sorted({e.scan for e in data.episodes(config.train_split)})
         options["vocab"] = object_vocabulary(data.root / "objects", scans, config.feature_dim)
     return options
+
+
+def feature_words(vocab: Vocabulary, feature_options: dict) -> np.ndarray:
+    """(feature_dim,) instruction-vocabulary id of each object-feature index's token (0 where the token is
+    not an instruction word, and for hashed features, whose indices stand for no single token)."""
+    words = np.zeros(feature_options["dim"], dtype=np.int64)
+    for token, d in (feature_options.get("vocab") or {}).items():
+        words[d] = vocab.stoi.get(token, 0)
+    return words
 
 
 def default_run_dir(config: TrainConfig) -> Path:
@@ -265,11 +274,13 @@ def prepare_run(config: TrainConfig, out: Path | None) -> RunSetup:
     feature_options = object_feature_options(config, data)
     features = FeatureStore.open(data_dir, "objects", **feature_options)
     policy = build_policy(config.model, config.model_config, len(vocab), features.dim)
+    policy.set_feature_words(feature_words(vocab, feature_options))
     learner = Learner(policy, data, config.train_split, env_config.replace(shuffle=True), vocab, features,
                       config.batch_episodes, lr=config.lr, grad_clip=config.grad_clip,
                       reinforce=REINFORCEConfig(gamma=config.gamma, ent_coef=config.entropy), ablate=config.ablate,
                       sac=SACDiscreteConfig(gamma=config.gamma, tau=config.sac_tau,
-                                            demo_coef=1.0 if config.demo_episodes else 0.0))
+                                            demo_coef=1.0 if config.demo_episodes else 0.0),
+                      device=resolve_device(config.learner_device))
     return RunSetup(run, data_dir, data, env_config, vocab, feature_options, features, policy, learner)
 
 
@@ -300,7 +311,8 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
     tracker = Tracker(run, config, tracking_uri, run_id=resumed[1]["mlflow_run_id"] if resumed else None)
     atomic_write_bytes(run / "mlflow_run_id.txt", (tracker.run.info.run_id + "\n").encode())
     say(f"run directory: {run}\ndata: {data_dir}  model: {config.model} "
-        f"({sum(p.numel() for p in policy.parameters()):,} parameters)  action space: {env_config.action_space}")
+        f"({sum(p.numel() for p in policy.parameters()):,} parameters)  action space: {env_config.action_space}  "
+        f"learner on {learner.device}")
     t0 = time.time()
     best, best_sr, step = None, -1.0, 0
     if resumed:

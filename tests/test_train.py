@@ -122,3 +122,98 @@ def test_ablations_blank_the_instructions_or_the_features(default_world):
     assert full.inputs(full.env.reset(seed=0)).pano.any() and np.count_nonzero(full.env.ep_tokens[:, 2:]) > 0
     with pytest.raises(ValueError, match="config ablate='sound' is invalid"):
         load_config(ROOT / "configs" / "smoke.yaml", ["ablate=sound"])
+
+
+def test_learner_device_is_resolved_and_checked():
+    import torch
+
+    from learner.learner import resolve_device
+
+    with pytest.raises(ValueError, match="config learner_device='gpu' is invalid"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["learner_device=gpu"])
+    assert resolve_device("cpu") == torch.device("cpu")
+    if torch.cuda.is_available():
+        assert resolve_device("auto").type == "cuda"
+    else:
+        assert resolve_device("auto") == torch.device("cpu")
+        with pytest.raises(ValueError, match="torch sees no CUDA GPU.*--entrypoint-num-gpus"):
+            resolve_device("cuda")
+
+
+def _learner_on(device, default_world, model_config):
+    import numpy as np
+    import torch
+
+    from actors.rollout import RolloutWorker
+    from learner.learner import Learner
+    from vlndist.data import DataDir
+    from vlndist.data.features import FeatureStore
+    from vlndist.data.tokenizer import Vocabulary
+    from vlndist.env.config import EnvConfig
+    from vlndist.models import build_policy
+
+    data = DataDir(default_world[0])
+    vocab = Vocabulary.build(e.instruction for e in data.episodes("train"))
+    env = EnvConfig(action_space="tree")
+    torch.manual_seed(0)
+    policy = build_policy("tree_transformer", model_config, len(vocab), 32)
+    worker = RolloutWorker(data.root, "train", 4, env, "tree_transformer", model_config, vocab, {"dim": 32}, seed=0)
+    records = [e.record for e in worker.run(4, "teacher")]
+    learner = Learner(policy, data, "train", env, vocab, FeatureStore.open(data.root, "objects", dim=32), 4,
+                      lr=1e-3, device=device)
+    return learner, records, np
+
+
+def test_learner_trains_on_its_device_and_publishes_cpu_weights(default_world):
+    """The learner's device holds the policy; weights() are CPU copies a CPU rollout worker loads. On a
+    machine with a GPU the same update runs there and gives the CPU's loss."""
+    import torch
+
+    mc = {"hidden": 16, "heads": 2, "language_layers": 1, "cross_layers": 1, "ffn": 32}
+    cpu, records, _ = _learner_on("cpu", default_world, mc)
+    stats = cpu.update(records, "bc")
+    w = cpu.weights()
+    assert all(v.device.type == "cpu" for v in w.values())
+    assert all(torch.equal(w[k], v) for k, v in cpu.policy.state_dict().items())
+    if torch.cuda.is_available():
+        gpu, records, _ = _learner_on("cuda", default_world, mc)
+        assert next(gpu.policy.parameters()).device.type == "cuda"
+        g = gpu.update(records, "bc")
+        assert abs(g["train/bc_loss"] - stats["train/bc_loss"]) < 1e-3
+        assert all(v.device.type == "cpu" for v in gpu.weights().values())
+
+
+def test_object_words_share_the_instruction_embedding(default_world):
+    """object_words: a feature index whose token is an instruction word enters through that word's
+    embedding (the feature_words buffer, saved and published with the weights); the ids are checked."""
+    import torch
+
+    from learner.local import feature_words
+    from vlndist.data.features import object_vocabulary
+    from vlndist.data.tokenizer import Vocabulary
+    from vlndist.data import DataDir
+
+    mc = {"hidden": 16, "heads": 2, "language_layers": 1, "cross_layers": 1, "ffn": 32, "object_words": True}
+    learner, records, np = _learner_on("cpu", default_world, mc)
+    policy = learner.policy
+    data = DataDir(default_world[0])
+    vocab = Vocabulary.build(e.instruction for e in data.episodes("train"))
+    fvocab = object_vocabulary(data.root / "objects", sorted({e.scan for e in data.episodes("train")}), 32)
+    words = feature_words(vocab, {"dim": 32, "vocab": fvocab})
+    assert words.shape == (32,) and words[fvocab["toilet"]] == vocab.stoi["toilet"] and words[31] == 0
+    assert policy.set_feature_words(words) and torch.equal(policy.feature_words, torch.as_tensor(words))
+    assert torch.equal(learner.weights()["feature_words"], torch.as_tensor(words))
+    with pytest.raises(ValueError, match="feature_words must be"):
+        policy.set_feature_words(np.zeros(5, dtype=np.int64))
+    f = torch.zeros(1, 32)
+    f[0, fvocab["toilet"]] = 1.0
+    assert not torch.allclose(policy._features(f), policy.feat[1](policy.feat[0](f)))
+    policy.zero_grad()
+    (policy._features(f) * torch.randn(1, 16)).sum().backward()
+    grad = policy.word.weight.grad
+    assert grad[vocab.stoi["toilet"]].abs().sum() > 0 and grad[vocab.stoi["kitchen"]].abs().sum() == 0
+    stats = learner.update(records, "bc")
+    assert np.isfinite(stats["train/bc_loss"])
+    # without the option the model has no buffer and ignores the call
+    plain = _learner_on("cpu", default_world, {k: v for k, v in mc.items() if k != "object_words"})[0].policy
+    assert not plain.set_feature_words(words) and not hasattr(plain, "feature_words")

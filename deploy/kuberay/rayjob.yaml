@@ -19,6 +19,9 @@ spec:
       VLNDIST_R2R_DIR: /mnt/vlndist/data/r2r
       MLFLOW_TRACKING_URI: http://mlflow.vlndist.svc.cluster.local:5000
       OMP_NUM_THREADS: "1"
+  # A GPU for the learner: uncomment, and give the head pod `nvidia.com/gpu: 1` (limits) and
+  # rayStartParams num-gpus: "1"; the learner (learner_device=auto) then trains on it.
+  # entrypointNumGpus: 1
   submissionMode: K8sJobMode
   shutdownAfterJobFinishes: true
   ttlSecondsAfterFinished: 600

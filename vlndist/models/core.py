@@ -81,6 +81,21 @@ class Policy(nn.Module):
     def encode_language(self, tokens: torch.Tensor, lengths: torch.Tensor) -> Language:
         raise NotImplementedError
 
+    def set_feature_words(self, words) -> bool:
+        """Tell a model with ``object_words`` on which instruction word each feature index stands for
+        (``words[d]``: a vocabulary id, 0 for none), so an object's feature shares that word's embedding.
+        Kept as a buffer: saved with the weights and sent with them to rollout workers. False (and nothing
+        changes) for a model without the option."""
+        buf = getattr(self, "feature_words", None)
+        if buf is None:
+            return False
+        words = torch.as_tensor(words, dtype=torch.long)
+        if words.shape != buf.shape or int(words.min()) < 0 or int(words.max()) >= self.vocab_size:
+            raise ValueError(f"feature_words must be {tuple(buf.shape)} ids in [0, {self.vocab_size}), got "
+                             f"shape {tuple(words.shape)}")
+        buf.copy_(words)
+        return True
+
     def initial_state(self, language: Language):
         return None
 

@@ -58,6 +58,9 @@ class TreeTransformerConfig:
     tree_attention: bool = True
     history: str = "tree"
     language_update: str = "cls"
+    # object feature index d also enters through the embedding of its instruction word (``feature_words``),
+    # so "stop by the toilet" and a view showing a toilet meet in one embedding from the first update
+    object_words: bool = False
 
     def __post_init__(self):
         for name in ("hidden", "heads", "ffn", "max_depth", "max_positions", "max_words"):
@@ -164,6 +167,8 @@ class TreeTransformer(Policy):
         # LXMERT's visual input encoder: features and orientation are projected and layer-normalised apart,
         # then added, so neither drowns the other whatever the scale of the features
         self.feat = nn.Sequential(nn.Linear(feature_dim, h), nn.LayerNorm(h))
+        if c.object_words:
+            self.register_buffer("feature_words", torch.zeros(feature_dim, dtype=torch.long))
         self.angle = nn.Sequential(nn.Linear(4 * ANGLE_TILE, h), nn.LayerNorm(h))
         self.pano_query = nn.Linear(h, h)
         self.kind = nn.Embedding(3, h)  # tree node, candidate leaf, the current node
@@ -194,6 +199,12 @@ class TreeTransformer(Policy):
     def _angle(self, a: torch.Tensor) -> torch.Tensor:
         return self.angle(a.repeat(*([1] * (a.dim() - 1)), ANGLE_TILE))  # tiled as geometry.angle_feature
 
+    def _features(self, f: torch.Tensor) -> torch.Tensor:
+        y = self.feat[0](f)
+        if self.config.object_words:  # sum of the object words' embeddings, weighted by the feature values
+            y = y + f @ self.word(self.feature_words)
+        return self.feat[1](y)
+
     def _visual_tokens(self, x: StepInputs):
         """Visual tokens (B, M, H), their may-attend mask (B, M, M), existence (B, M), and where the
         candidates sit among them (index of the first candidate token)."""
@@ -201,13 +212,13 @@ class TreeTransformer(Policy):
         B, N = x.tree_parent.shape
         # the current panorama, attention-pooled with the pointer node as query, goes into the pointer node
         fd = lambda f: F.dropout(f, c.feature_dropout, self.training) if c.feature_dropout else f  # noqa: E731
-        pano = self.feat(fd(x.pano)) + self._angle(x.view_angle)
-        nodes = self.feat(fd(x.node_feat)) + self._angle(x.node_angle) + self.kind.weight[0]
+        pano = self._features(fd(x.pano)) + self._angle(x.view_angle)
+        nodes = self._features(fd(x.node_feat)) + self._angle(x.node_angle) + self.kind.weight[0]
         cur = F.one_hot(x.pointer, N).to(nodes.dtype)[..., None]
         q = self.pano_query(torch.einsum("bnh,bn->bh", nodes, cur[..., 0]))
         att = torch.softmax(torch.einsum("bh,bvh->bv", q, pano) / pano.shape[-1] ** 0.5, dim=-1)
         nodes = nodes + cur * (torch.einsum("bv,bvh->bh", att, pano)[:, None] + self.kind.weight[2])
-        cand = self.feat(fd(x.cand_feat)) + self._angle(x.cand_angle) + self.kind.weight[1]
+        cand = self._features(fd(x.cand_feat)) + self._angle(x.cand_angle) + self.kind.weight[1]
         cand = torch.where(x.stop_mask[..., None], self.stop.expand_as(cand), cand)
         cand_depth = torch.gather(x.tree_depth, 1, x.cand_node) + 1
         if c.history == "sequence":
