@@ -243,11 +243,18 @@ def test_engine_batched_forward_equals_single_rows(run_dir, world, episode):
         env = engine.start(episode.scan, episode.start, episode.heading, engine.env_config(space, None))
         rows.append(Decision(engine.inputs(env.obs), engine.tokens(episode.instruction)))
     rows.append(Decision(rows[0].inputs, engine.tokens("turn left and stop at the bed")))
+    # rows given as observations are built inside the batch, grouped by shape, mixed with prebuilt rows
+    for space in ("panoramic", "tree", "tree"):
+        env = engine.start(episode.scan, episode.start, episode.heading + 1.0, engine.env_config(space, None))
+        if space == "tree":
+            env.step(np.array([1], dtype=np.int64))
+        rows.append(Decision(None, engine.tokens(episode.instruction), obs=env.obs))
     together = engine.decide(rows)
+    assert len(together) == 6
     for row, res in zip(rows, together):
         alone = engine.decide([row])[0]
         np.testing.assert_allclose(res.logits, alone.logits, rtol=1e-4, atol=1e-5)
-    assert engine.metrics.batch.counts[engine.metrics.batch.buckets.index(4)] >= 1  # a batch of 3 was counted
+    assert engine.metrics.batch.counts[engine.metrics.batch.buckets.index(8)] >= 1  # a batch of 6 was counted
 
 
 @pytest.mark.parametrize("space", ["tree", "panoramic"])

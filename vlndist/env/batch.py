@@ -36,6 +36,37 @@ from .world import World
 INF = np.inf
 
 
+def _panoramic_tables(w: World, C: int, avast: bool) -> tuple:
+    """(int table (G, 2C+1): candidates, slots, valid count; float table (G, 2C): headings, elevations;
+    mask (G, C); dropped neighbours per viewpoint; whether any are dropped), cached on the world."""
+    cache = w.__dict__.setdefault("_panoramic_tables", {})
+    if (C, avast) in cache:
+        return cache[(C, avast)]
+    G, D = w.num_viewpoints, w.max_degree
+    nb, slot = (w.nbr_avast, w.avast_slot) if avast else (w.nbr, np.broadcast_to(np.arange(D), (G, D)))
+    keep = min(D, C - 1)
+    nvalid = np.minimum(w.degree, C - 1)
+    dropped = w.degree - nvalid
+    first = 1 if avast else 0
+    cand = np.full((G, C), -1, dtype=np.int64)
+    slots = np.full((G, C), -1, dtype=np.int64)
+    cand[:, first:first + keep] = nb[:, :keep]
+    slots[:, first:first + keep] = np.where(nb[:, :keep] >= 0, slot[:, :keep], -1)
+    rows = np.arange(G)[:, None]
+    ok = slots >= 0
+    heading = np.where(ok, w.nbr_heading[rows, np.maximum(slots, 0)], 0.0)
+    elevation = np.where(ok, w.nbr_elevation[rows, np.maximum(slots, 0)], 0.0).astype(np.float32)
+    mask = np.arange(C)[None, :] <= nvalid[:, None]
+    # one int and one float table, so an observation is two gathers: (cand, slot, stop index / count)
+    # and (heading, elevation)
+    tables = (np.concatenate([cand, slots, nvalid[:, None]], axis=1), np.concatenate([heading, elevation], axis=1),
+              mask, dropped, bool(dropped.any()))
+    for t in tables[:4]:
+        t.setflags(write=False)
+    cache[(C, avast)] = tables
+    return tables
+
+
 class BatchEnv:
     """``reset(seed)`` -> obs; ``step(actions)`` -> (obs, reward, done, finished). ``finished`` lists one
     record per episode that ended in this step: ``{"slot", "instr_id", "trajectory" (viewpoint ids),
@@ -108,28 +139,11 @@ class BatchEnv:
         self.ep_int0 = np.stack([np.arange(len(eps)), self.ep_table, self.ep_len, self.ep_start], axis=1)
         if self.vocab is not None:
             self.ep_tokens = self.vocab.encode_batch([e.instruction for e in eps])[0]
-        # panoramic candidate tables per viewpoint, already in the action layout (STOP last or first)
-        G, C, D = w.num_viewpoints, self.C, w.max_degree
-        avast = self.config.candidate_order == "avast"
-        nb, slot = (w.nbr_avast, w.avast_slot) if avast else (w.nbr, np.broadcast_to(np.arange(D), (G, D)))
-        keep = min(D, C - 1)
-        self.pan_nvalid = np.minimum(w.degree, C - 1)
-        self.pan_dropped = w.degree - self.pan_nvalid
-        self._pan_can_drop = bool(self.pan_dropped.any())
-        first = 1 if avast else 0
-        self.pan_cand = np.full((G, C), -1, dtype=np.int64)
-        self.pan_slot = np.full((G, C), -1, dtype=np.int64)
-        self.pan_cand[:, first:first + keep] = nb[:, :keep]
-        self.pan_slot[:, first:first + keep] = np.where(nb[:, :keep] >= 0, slot[:, :keep], -1)
-        rows = np.arange(G)[:, None]
-        ok = self.pan_slot >= 0
-        self.pan_heading = np.where(ok, w.nbr_heading[rows, np.maximum(self.pan_slot, 0)], 0.0)
-        self.pan_elevation = np.where(ok, w.nbr_elevation[rows, np.maximum(self.pan_slot, 0)], 0.0).astype(np.float32)
-        self.pan_mask = np.arange(C)[None, :] <= self.pan_nvalid[:, None]
-        # one int and one float table, so an observation is two gathers: (cand, slot, stop index / count)
-        # and (heading, elevation)
-        self.pan_int = np.concatenate([self.pan_cand, self.pan_slot, self.pan_nvalid[:, None]], axis=1)
-        self.pan_float = np.concatenate([self.pan_heading, self.pan_elevation], axis=1)
+        # panoramic candidate tables per viewpoint, already in the action layout (STOP last or first): they
+        # depend on the world and the layout only, so they are built once per world (a server starts a
+        # one-episode env per request episode)
+        (self.pan_int, self.pan_float, self.pan_mask, self.pan_dropped,
+         self._pan_can_drop) = _panoramic_tables(self.world, self.C, self.config.candidate_order == "avast")
 
     def _alloc(self) -> None:
         """Slot state in a few arrays with named column views, so starting an episode in many slots at

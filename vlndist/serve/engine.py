@@ -52,12 +52,14 @@ _VIEW_ELEVATION = (_VIEW // 12 - 1) * (np.pi / 6)
 
 @dataclass
 class Decision:
-    """One row of a batched forward: ``inputs`` (lead (1,)), ``tokens`` (vocab.max_length,) ids and the
-    row's recurrent state (``None``: the policy's initial state for this instruction)."""
+    """One row of a batched forward: ``inputs`` (lead (1,)), or the env observation ``obs`` (lead (1,)) they
+    are built from inside the batch (rows with observations of one shape share one InputBuilder call);
+    ``tokens`` (vocab.max_length,) ids and the row's recurrent state (``None``: the policy's initial state)."""
 
-    inputs: StepInputs
+    inputs: StepInputs | None
     tokens: np.ndarray
     state: object = None
+    obs: dict | None = None
 
 
 @dataclass
@@ -250,12 +252,33 @@ class Engine:
             lang = self._language([it.tokens for it in items])
             states = [it.state if it.state is not None else self.policy.initial_state(lang.select(slice(i, i + 1)))
                       for i, it in enumerate(items)]
-            out = self.policy.act(lang, _cat_state(states), concat_inputs([it.inputs for it in items]))
+            out = self.policy.act(lang, _cat_state(states), self._batch_inputs(items))
             logits = out.logits.float().numpy()
-            res = [DecisionResult(logits[i, : it.inputs.cand_mask.shape[1]].copy(), _row_state(out.state, i))
-                   for i, it in enumerate(items)]
+            width = [it.inputs.cand_mask.shape[1] if it.inputs is not None else np.shape(it.obs["action_mask"])[1]
+                     for it in items]
+            res = [DecisionResult(logits[i, : width[i]].copy(), _row_state(out.state, i)) for i in range(len(items))]
         self.metrics.batch_size(len(items))
         return res
+
+    def _batch_inputs(self, items: list[Decision]) -> StepInputs:
+        """The batch's StepInputs in item order: rows given as observations are built together, one
+        InputBuilder call per observation shape (per action space and max_steps)."""
+        groups: dict = {}
+        for i, it in enumerate(items):
+            key = None if it.obs is None else tuple((k, np.shape(v)) for k, v in it.obs.items())
+            groups.setdefault(key, []).append(i)
+        if len(groups) == 1 and None not in groups:
+            return self.inputs({k: np.concatenate([it.obs[k] for it in items]) for k in items[0].obs})
+        rows: list = [None] * len(items)
+        for key, idx in groups.items():
+            if key is None:
+                for i in idx:
+                    rows[i] = items[i].inputs
+                continue
+            x = self.inputs({k: np.concatenate([items[i].obs[k] for i in idx]) for k in items[idx[0]].obs})
+            for j, i in enumerate(idx):
+                rows[i] = x.select(slice(j, j + 1))
+        return concat_inputs(rows)
 
     # --- request pieces -------------------------------------------------------------------------------
     def tokens(self, text: str | None, field: str = "instruction") -> np.ndarray:
@@ -328,7 +351,7 @@ class Engine:
         env = self.start(req.scan, req.viewpoint, req.heading, config)
         tree, obs, state, decisions = config.action_space == "tree", env.obs, None, []
         while True:
-            res = await decide(Decision(self.inputs(obs), tokens, state))
+            res = await decide(Decision(None, tokens, state, obs=obs))
             state = res.state
             action, cands = self.candidates(obs, res.logits, tree)
             chosen = next(c for c in cands if c["index"] == action)
@@ -391,7 +414,7 @@ class Engine:
         if req.viewpoint is not None and req.viewpoint != here and payload["a"]:
             raise ApiError(409, "position_mismatch", f"viewpoint: the state puts the agent at {here!r}, "
                            f"not {req.viewpoint[:80]!r}", "viewpoint")
-        res = await decide(Decision(self.inputs(obs), tokens, state))
+        res = await decide(Decision(None, tokens, state, obs=obs))
         action, cands = self.candidates(obs, res.logits, config.action_space == "tree")
         chosen = next(c for c in cands if c["index"] == action)
         step = len(payload["a"])
