@@ -530,7 +530,7 @@ class _Driver:
             import ray
 
             demos = ray.get(pool.actors[0].collect.remote(config.demo_episodes, "teacher", 0.0, -2, -1, []))
-            rr.extend([dc.replace(r, is_demo=True) for r in demos.records])
+            rr.extend([dc.replace(r, is_demo=True) for r in demos.records[: config.demo_episodes]])
         return rr
 
     def _check_resources(self, ray) -> None:

@@ -47,7 +47,17 @@ MODE = {"bc": "teacher", "dagger": "dagger", "reinforce": "sample", "sac": "samp
 
 
 def resolve_data(config: TrainConfig) -> Path:
-    """The config's data directory; ``synthetic`` is generated under the cache directory on first use."""
+    """The config's data directory; ``synthetic`` is generated under the cache directory on first use;
+    ``r2r`` is the real R2R-format directory (``$VLNDIST_R2R_DIR``, else ``../shared/data/r2r``)."""
+    if config.data == "r2r":
+        from vlndist.data.paths import r2r_dir
+
+        path = r2r_dir()
+        if path is None or not (path / "connectivity").is_dir():
+            raise FileNotFoundError("config data: r2r needs an R2R-format directory: set VLNDIST_R2R_DIR (now "
+                                    f"{os.environ.get('VLNDIST_R2R_DIR') or 'unset'}; ../shared/data/r2r beside the "
+                                    "checkout is the default)")
+        return path
     if config.data != "synthetic":
         path = Path(config.data).expanduser().resolve()
         if not (path / "connectivity").is_dir():
@@ -346,7 +356,8 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
                     replay = RecurrentReplay(config.replay_capacity, demo_capacity_steps=config.replay_capacity,
                                              demo_ratio=config.demo_ratio if config.demo_episodes else 0.0,
                                              seed=config.seed)
-                    for demo in worker.run(config.demo_episodes, "teacher") if config.demo_episodes else []:
+                    demos = worker.run(config.demo_episodes, "teacher") if config.demo_episodes else []
+                    for demo in demos[: config.demo_episodes]:
                         replay.add(dataclasses.replace(demo.record, is_demo=True))
                 replay.extend([e.record for e in episodes])
                 batch = replay.sample_episodes(config.batch_episodes)

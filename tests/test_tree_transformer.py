@@ -180,6 +180,10 @@ def test_reevaluating_stored_episodes_matches_acting(default_world, space, kw):
     for t, logits in enumerate(acted):
         ok = torch.from_numpy(valid[t])
         a, b = out.logits[:, t][ok], logits[ok]
+        # the stored batch is as wide as its widest step; this step's own batch may be narrower
+        w = b.shape[-1]
+        assert a.shape[-1] >= w and torch.isinf(a[:, w:]).all()
+        a = a[:, :w]
         assert torch.equal(torch.isinf(a), torch.isinf(b))
         assert torch.allclose(a[torch.isfinite(a)], b[torch.isfinite(b)], atol=1e-5)
 

@@ -103,7 +103,11 @@ class InputBuilder:
         return int(self.array.shape[2])
 
     def __call__(self, obs: dict) -> StepInputs:
-        """Inputs of a batch of observations (arrays with any leading shape, e.g. (B,) or (B, T))."""
+        """Inputs of a batch of observations (arrays with any leading shape, e.g. (B,) or (B, T)). The
+        candidate and tree-node axes are cut to the widest row of this batch (the env pads them to the
+        config's maxima: 32 candidates, 2 + max_steps nodes), so the model attends over no padding columns
+        that every row has; logits come back as wide as the widest row's candidates."""
+        obs = trim_widths(obs)
         w = self.world
         vp = np.asarray(obs["viewpoint"])
         lead = vp.shape
@@ -155,6 +159,36 @@ class InputBuilder:
             key=t(key.astype(np.int64)), history=t(np.where(hist_mask, hist, 0).astype(np.int64)),
             history_mask=t(hist_mask),
         )
+
+
+_CANDIDATE_AXIS = ("candidates", "candidate_from_node", "candidate_heading", "candidate_elevation", "action_mask")
+_NODE_AXIS = ("tree_viewpoint", "tree_parent", "tree_depth")
+
+
+def candidate_width(action_mask) -> int:
+    """Candidate columns up to the last one any row of ``action_mask`` (*, C) may take (at least 1)."""
+    mask = np.asarray(action_mask)
+    cols = np.flatnonzero(mask.reshape(-1, mask.shape[-1]).any(axis=0))
+    return int(cols[-1]) + 1 if len(cols) else 1
+
+
+def trim_widths(obs: dict) -> dict:
+    """``obs`` with its candidate axis cut after the last action any row may take and its tree-node axis
+    after the largest tree (views: nothing is copied). Every index the observation holds (actions, STOP,
+    candidate_from_node, pointer, parents) stays inside the cut."""
+    mask = np.asarray(obs["action_mask"])
+    if mask.size == 0:
+        return obs
+    cw = candidate_width(mask)
+    nw = max(1, int(np.asarray(obs["tree_size"]).max()))
+    if cw == mask.shape[-1] and nw == np.shape(obs["tree_viewpoint"])[-1]:
+        return obs
+    out = dict(obs)
+    for k in _CANDIDATE_AXIS:
+        out[k] = np.asarray(obs[k])[..., :cw]
+    for k in _NODE_AXIS:
+        out[k] = np.asarray(obs[k])[..., :nw]
+    return out
 
 
 def stack_observations(steps: list[dict]) -> dict:

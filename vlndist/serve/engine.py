@@ -36,6 +36,7 @@ from ..env.batch import BatchEnv
 from ..env.config import EnvConfig
 from ..env.world import World
 from ..models import InputBuilder, Language, StepInputs, load_policy
+from ..models.inputs import candidate_width
 from .errors import ApiError, invalid
 from .metrics import Metrics
 from .schemas import ActRequest, NavigateRequest
@@ -254,7 +255,7 @@ class Engine:
                       for i, it in enumerate(items)]
             out = self.policy.act(lang, _cat_state(states), self._batch_inputs(items))
             logits = out.logits.float().numpy()
-            width = [it.inputs.cand_mask.shape[1] if it.inputs is not None else np.shape(it.obs["action_mask"])[1]
+            width = [it.inputs.cand_mask.shape[1] if it.inputs is not None else candidate_width(it.obs["action_mask"])
                      for it in items]
             res = [DecisionResult(logits[i, : width[i]].copy(), _row_state(out.state, i)) for i in range(len(items))]
         self.metrics.batch_size(len(items))

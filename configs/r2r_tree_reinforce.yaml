@@ -1,0 +1,25 @@
+# Real R2R (../shared/data/r2r, or $VLNDIST_R2R_DIR): a Tree-Transformer in the tree action space on the
+# REVERIE object features, behaviour cloning with the teacher, then REINFORCE (the AVAST paper's fine-tuning)
+# with the tree-nDTW reward. Train on train_rest (55 scans), select on val_seen_rest, report on dev_unseen
+# (6 held-out houses) and val_seen_rest. Sized for 60 minutes on 2 CPU cores (time_budget_s stops it there).
+name: r2r_tree_reinforce
+data: r2r
+train_split: train_rest
+select_split: val_seen_rest
+eval_splits: [val_seen_rest, dev_unseen]
+env: {action_space: tree, tree_k: 5, reward: tree_ndtw, max_steps: 15}
+model: tree_transformer
+model_config: {hidden: 64, heads: 4, language_layers: 1, cross_layers: 2, ffn: 128, feature_dropout: 0.2,
+               object_words: true}
+feature_dim: 256
+envs: 32
+batch_episodes: 32
+lr: 0.001
+phases:
+  - {algo: bc, updates: 4000}
+  - {algo: reinforce, updates: 800}
+eval_every: 500
+eval_limit: 300
+checkpoint_every: 500
+time_budget_s: 3300
+seed: 0
