@@ -1,6 +1,7 @@
-# The README's main job: a Tree-Transformer on the synthetic world in the tree action space, behaviour
-# cloning with the teacher, then DAgger (student forcing labelled by the DAgger oracle). The world has 64
-# training houses (the default world's 16 are too few for the policy to generalise to unseen houses).
+# The README's main job: a Tree-Transformer on the synthetic world in the tree action space, trained by
+# behaviour cloning with the teacher for the whole budget (DAgger in the tree space lowered SR at this budget:
+# docs/RESULTS.md). The world has 64 training houses (the default world's 16 are too few for the policy to
+# generalise to unseen houses). Object features share the instruction words' embeddings (object_words).
 name: quickstart
 data: synthetic
 synthetic_seed: 0
@@ -10,15 +11,15 @@ select_split: val_seen
 eval_splits: [val_seen, val_unseen]
 env: {action_space: tree, tree_k: 5, reward: tree_ndtw, max_steps: 15}
 model: tree_transformer
-model_config: {hidden: 64, heads: 4, language_layers: 1, cross_layers: 2, ffn: 128, feature_dropout: 0.2}
+model_config: {hidden: 64, heads: 4, language_layers: 1, cross_layers: 2, ffn: 128, feature_dropout: 0.2,
+               object_words: true}
 feature_dim: 128
 envs: 32
 batch_episodes: 32
 lr: 0.001
 phases:
-  - {algo: bc, updates: 400}
-  - {algo: dagger, updates: 600, beta0: 0.5, beta_min: 0.0}
-eval_every: 200
+  - {algo: bc, updates: 3000}
+eval_every: 400
 eval_limit: 192
 checkpoint_every: 500
 time_budget_s: 780

@@ -8,6 +8,11 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 . .venv/bin/activate
 run="${VLNDIST_RUNS:-runs}/quickstart-$(date +%Y%m%d-%H%M%S)"
+args=("$@")
+for ((i = 0; i < ${#args[@]}; i++)); do  # an --out among the extra arguments names the run directory
+  if [[ "${args[i]}" == "--out" && $((i + 1)) -lt ${#args[@]} ]]; then run="${args[i + 1]}"; fi
+  if [[ "${args[i]}" == --out=* ]]; then run="${args[i]#--out=}"; fi
+done
 vlndist train --config configs/quickstart.yaml --out "$run" "$@"
 data="$(python -c "import sys, yaml; print(yaml.safe_load(open(sys.argv[1]))['data'])" "$run/config.yaml")"
 echo
