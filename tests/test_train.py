@@ -141,7 +141,6 @@ def test_learner_device_is_resolved_and_checked():
 
 
 def _learner_on(device, default_world, model_config):
-    import numpy as np
     import torch
 
     from actors.rollout import RolloutWorker
@@ -161,7 +160,7 @@ def _learner_on(device, default_world, model_config):
     records = [e.record for e in worker.run(4, "teacher")]
     learner = Learner(policy, data, "train", env, vocab, FeatureStore.open(data.root, "objects", dim=32), 4,
                       lr=1e-3, device=device)
-    return learner, records, np
+    return learner, records
 
 
 def test_learner_trains_on_its_device_and_publishes_cpu_weights(default_world):
@@ -170,13 +169,13 @@ def test_learner_trains_on_its_device_and_publishes_cpu_weights(default_world):
     import torch
 
     mc = {"hidden": 16, "heads": 2, "language_layers": 1, "cross_layers": 1, "ffn": 32}
-    cpu, records, _ = _learner_on("cpu", default_world, mc)
+    cpu, records = _learner_on("cpu", default_world, mc)
     stats = cpu.update(records, "bc")
     w = cpu.weights()
     assert all(v.device.type == "cpu" for v in w.values())
     assert all(torch.equal(w[k], v) for k, v in cpu.policy.state_dict().items())
     if torch.cuda.is_available():
-        gpu, records, _ = _learner_on("cuda", default_world, mc)
+        gpu, records = _learner_on("cuda", default_world, mc)
         assert next(gpu.policy.parameters()).device.type == "cuda"
         g = gpu.update(records, "bc")
         assert abs(g["train/bc_loss"] - stats["train/bc_loss"]) < 1e-3
@@ -186,15 +185,16 @@ def test_learner_trains_on_its_device_and_publishes_cpu_weights(default_world):
 def test_object_words_share_the_instruction_embedding(default_world):
     """object_words: a feature index whose token is an instruction word enters through that word's
     embedding (the feature_words buffer, saved and published with the weights); the ids are checked."""
+    import numpy as np
     import torch
 
     from learner.local import feature_words
+    from vlndist.data import DataDir
     from vlndist.data.features import object_vocabulary
     from vlndist.data.tokenizer import Vocabulary
-    from vlndist.data import DataDir
 
     mc = {"hidden": 16, "heads": 2, "language_layers": 1, "cross_layers": 1, "ffn": 32, "object_words": True}
-    learner, records, np = _learner_on("cpu", default_world, mc)
+    learner, records = _learner_on("cpu", default_world, mc)
     policy = learner.policy
     data = DataDir(default_world[0])
     vocab = Vocabulary.build(e.instruction for e in data.episodes("train"))
