@@ -307,21 +307,12 @@ def still_alive(srv, ep) -> None:
 
 
 # --- the properties ----------------------------------------------------------------------------------------
-def test_fuzz_navigate(server, known, episode):
+@pytest.mark.parametrize("path, bodies", [("/v1/navigate", navigate_body), ("/v1/act", act_body)])
+def test_fuzz_endpoint(server, known, episode, path, bodies):
     @FUZZ
-    @given(body=weighted((4, navigate_body(known)), (1, junk)), how=ENCODINGS, accept=ACCEPTS)
+    @given(body=weighted((4, bodies(known)), (1, junk)), how=ENCODINGS, accept=ACCEPTS)
     def prop(body, how, accept):
-        post(server, "/v1/navigate", body, how, accept)
-
-    prop()
-    still_alive(server, episode)
-
-
-def test_fuzz_act(server, known, episode):
-    @FUZZ
-    @given(body=weighted((4, act_body(known)), (1, junk)), how=ENCODINGS, accept=ACCEPTS)
-    def prop(body, how, accept):
-        post(server, "/v1/act", body, how, accept)
+        post(server, path, body, how, accept)
 
     prop()
     still_alive(server, episode)
