@@ -16,8 +16,8 @@ envs: 32
 batch_episodes: 32
 lr: 0.001
 phases:
-  - {algo: bc, updates: 4000}
-  - {algo: reinforce, updates: 800}
+  - {algo: bc, updates: 1500}
+  - {algo: reinforce, updates: 1000}
 eval_every: 500
 eval_limit: 300
 checkpoint_every: 500
