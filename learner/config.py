@@ -14,6 +14,7 @@ from pathlib import Path
 
 import yaml
 
+from vlndist.data.features import ROOM_PREFIX, WEIGHTING
 from vlndist.env.config import EnvConfig
 
 ALGOS = ("bc", "dagger", "reinforce", "sac")
@@ -50,6 +51,8 @@ class TrainConfig:
     model_config: dict = field(default_factory=dict)
     feature_dim: int = 256
     feature_vocab: str = "train"  # objects -> feature index: "train" (vocabulary of the train scans) or "hash"
+    feature_room_prefix: str = "token"  # "bath#cabinet": room word as its own token ("token"), dropped, or "join"ed
+    feature_weighting: str = "area"  # a token's value in a view: "area" (log(1 + 100 x box area)) or "presence"
     envs: int = 32
     batch_episodes: int = 32
     lr: float = 3e-4
@@ -93,6 +96,12 @@ class TrainConfig:
                 raise ValueError(f"config {name}={v!r} is invalid: expected an int >= 1")
         if self.feature_vocab not in ("train", "hash"):
             raise ValueError(f"config feature_vocab={self.feature_vocab!r} is invalid: expected train or hash")
+        if self.feature_room_prefix not in ROOM_PREFIX:
+            raise ValueError(f"config feature_room_prefix={self.feature_room_prefix!r} is invalid: "
+                             f"expected {', '.join(ROOM_PREFIX)}")
+        if self.feature_weighting not in WEIGHTING:
+            raise ValueError(f"config feature_weighting={self.feature_weighting!r} is invalid: "
+                             f"expected {', '.join(WEIGHTING)}")
         for name in ("workers", "worker_threads"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:

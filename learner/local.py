@@ -76,11 +76,17 @@ def resolve_data(config: TrainConfig) -> Path:
 
 def object_feature_options(config: TrainConfig, data: DataDir) -> dict:
     """Options of the ``objects`` feature back-end: its size and, unless hashing, the token vocabulary of
-    the training split's houses (saved with the policy, so other data directories map tokens the same way)."""
+    the training split's houses (saved with the policy, so other data directories map tokens the same way);
+    room_prefix and weighting only where they differ from the defaults, so older policies read the same."""
     options = {"dim": config.feature_dim}
+    if config.feature_room_prefix != "token":
+        options["room_prefix"] = config.feature_room_prefix
+    if config.feature_weighting != "area":
+        options["weighting"] = config.feature_weighting
     if config.feature_vocab == "train":
         scans = sorted({e.scan for e in data.episodes(config.train_split)})
-        options["vocab"] = object_vocabulary(data.root / "objects", scans, config.feature_dim)
+        options["vocab"] = object_vocabulary(data.root / "objects", scans, config.feature_dim,
+                                             config.feature_room_prefix)
     return options
 
 

@@ -47,6 +47,21 @@ def test_objects_backend_weights_by_box_area(tiny):
     assert isinstance(again.array, np.memmap) and np.array_equal(again.get("tiny", "a"), f)
 
 
+def test_objects_presence_weighting_and_room_prefix_options(tiny):
+    sofa = {"name": "sofa", "visible_pos": [0, 13], "bbox2d": [[0, 0, 320, 240], [10, 10, 64, 48]]}
+    cab = {"name": "bath#cabinet", "visible_pos": [13], "bbox2d": [[0, 0, 640, 480]]}
+    write_objects(tiny, {v: ({"1": sofa, "2": cab} if v == "a" else {}) for v in "abcde"})
+    vocab = object_vocabulary(tiny / "objects", ["tiny"], dim=8, room_prefix="drop")
+    assert vocab == {"cabinet": 0, "sofa": 1}  # "bath" is gone with its prefix (ties: alphabetical)
+    f = FeatureStore.open(tiny, "objects", dim=8, vocab=vocab, room_prefix="drop", weighting="presence").get("tiny", "a")
+    assert f[0, 1] == f[13, 1] == 1.0 and f[13, 0] == 1.0  # seen: 1 whatever the box size
+    assert f[0, 0] == 0.0 and f.sum() == 3.0  # unseen: 0; nothing else set (no unknown bucket used)
+    area = FeatureStore.open(tiny, "objects", dim=8, vocab=vocab, room_prefix="drop").get("tiny", "a")
+    assert area[13, 1] < area[0, 1] < area[13, 0]  # the default weighs by area: a different cached array
+    with pytest.raises(ValueError, match="weighting must be one of"):
+        FeatureStore.open(tiny, "objects", dim=8, weighting="count")
+
+
 def test_objects_vocabulary_from_train_scans_has_no_collisions_and_an_unknown_bucket(tiny):
     sofa = {"name": "sofa", "visible_pos": [0], "bbox2d": [[0, 0, 320, 240]]}
     cab = {"name": "bath#cabinet", "visible_pos": [13], "bbox2d": [[0, 0, 640, 480]]}

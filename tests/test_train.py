@@ -99,6 +99,23 @@ def test_bad_config_values_are_named(tmp_path):
         load_config(ROOT / "configs" / "smoke.yaml", ["env.reward=dist"])
     with pytest.raises(ValueError, match="phase algo='ppo' is invalid"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: ppo, updates: 3}]"])
+    with pytest.raises(ValueError, match="config feature_room_prefix='strip' is invalid"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["feature_room_prefix=strip"])
+    with pytest.raises(ValueError, match="config feature_weighting='count' is invalid"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["feature_weighting=count"])
+
+
+def test_object_feature_options_follow_the_config(default_world):
+    from learner.local import object_feature_options
+    from vlndist.data import DataDir
+
+    data = DataDir(default_world[0])
+    plain = object_feature_options(load_config(ROOT / "configs" / "smoke.yaml"), data)
+    assert set(plain) == {"dim", "vocab"}  # the defaults are not written, so older policies read the same
+    opts = object_feature_options(load_config(ROOT / "configs" / "smoke.yaml", [
+        "feature_room_prefix=drop", "feature_weighting=presence"]), data)
+    assert opts["room_prefix"] == "drop" and opts["weighting"] == "presence"
+    assert not any("#" in t for t in opts["vocab"]) and len(opts["vocab"]) <= len(plain["vocab"])
 
 
 def test_ablations_blank_the_instructions_or_the_features(default_world):

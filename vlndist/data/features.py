@@ -8,7 +8,9 @@ Observations carry ids; models gather features here (DESIGN principle 1). Back-e
   ``a`` is stored as ``log(1 + 100 a)`` (a box of 1% of the image -> 0.69, the whole image -> 4.6), so the
   many small boxes are not a hundred times weaker than the angle features a model adds them to. Names such as ``bath#cabinet`` are split at ``#``;
   ``room_prefix`` says whether the room word is kept as its own token (``"token"``), dropped (``"drop"``),
-  or the whole name kept as one token (``"join"``).
+  or the whole name kept as one token (``"join"``). ``weighting`` says what a token's value in a view is:
+  ``"area"`` (the summed box area, as above) or ``"presence"`` (1 where the token is seen in the view, else
+  0: a measure of what the area weighting buys).
 - ``tsv``: the R2R TSV (``scanId, viewpointId, image_w, image_h, vfov, features``; base64 float32 (36, 2048)).
 - ``hdf5``: one dataset per viewpoint, key ``f"{scan}_{viewpoint}"``, shape (36, D), read lazily.
 
@@ -37,6 +39,7 @@ from .scan import Scan
 
 BACKENDS = ("objects", "tsv", "hdf5")
 ROOM_PREFIX = ("token", "drop", "join")
+WEIGHTING = ("area", "presence")
 _CACHE_VERSION = 2
 AREA_SCALE = 100.0  # a token's summed box area a (fraction of the image) is stored as log(1 + 100 a)
 
@@ -156,7 +159,7 @@ class FeatureStore:
 
     @classmethod
     def from_objects(cls, objects_dir: Path, dim: int = 256, room_prefix: str = "token",
-                     vocab: dict[str, int] | None = None) -> "FeatureStore":
+                     vocab: dict[str, int] | None = None, weighting: str = "area") -> "FeatureStore":
         """The ``objects`` back-end (see module docstring). With ``vocab`` (token -> bucket < dim), tokens
         outside it go to bucket ``dim - 1`` (the unknown bucket); otherwise tokens are hashed."""
         objects_dir = Path(objects_dir)
@@ -164,6 +167,8 @@ class FeatureStore:
             raise ValueError(f"objects feature dim must be at least 2, got {dim}")
         if room_prefix not in ROOM_PREFIX:
             raise ValueError(f"room_prefix must be one of {ROOM_PREFIX}, got {room_prefix!r}")
+        if weighting not in WEIGHTING:
+            raise ValueError(f"weighting must be one of {WEIGHTING}, got {weighting!r}")
         if not objects_dir.is_dir():
             raise DataError(objects_dir, "no objects/ folder: the objects feature back-end needs REVERIE annotations")
         if vocab is not None and any(not 0 <= int(i) < dim - 1 for i in vocab.values()):
@@ -172,7 +177,8 @@ class FeatureStore:
         if not files:
             raise DataError(objects_dir, "no object annotation files")
         h = hashlib.blake2b(digest_size=10)
-        h.update(json.dumps([dim, room_prefix, sorted((vocab or {}).items()), _CACHE_VERSION]).encode())
+        key = [dim, room_prefix, sorted((vocab or {}).items()), _CACHE_VERSION] + ([weighting] if weighting != "area" else [])
+        h.update(json.dumps(key).encode())
         for f in files:
             st = f.stat()
             h.update(f"{f.name}:{st.st_size}:{st.st_mtime_ns};".encode())
@@ -201,7 +207,10 @@ class FeatureStore:
                                 out[r, int(ix), b] += w
                     except (KeyError, TypeError, ValueError, IndexError) as e:
                         raise DataError(f, f"bad object annotation: {e}", f"{scan}_{vp} object {oid}") from None
-            np.log1p(AREA_SCALE * out, out=out)
+            if weighting == "presence":
+                np.greater(out, 0.0, out=out)
+            else:
+                np.log1p(AREA_SCALE * out, out=out)
 
         array = _cached_array(base, (len(files), NUM_VIEWS, dim), fill, keys)
         return cls(array, keys, str(objects_dir), "objects")
