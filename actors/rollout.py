@@ -141,7 +141,7 @@ class RolloutWorker:
             else:
                 x = self.inputs(obs)
                 with torch.inference_mode():
-                    step = self.policy.act(self.lang, self.state, x)
+                    step = self.policy.act(self.lang, self.state, x, only_logits=True)
                 self.state = step.state
                 logp = torch.log_softmax(step.logits, dim=-1)
             if mode == "greedy":

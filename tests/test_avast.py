@@ -392,6 +392,9 @@ def test_reevaluating_env_episodes_matches_acting(default_world, tracker):
         steps.append(obs)
         with torch.no_grad():
             out = m.act(lang, state, build(obs))
+            lean = m.act(lang, state, build(obs), only_logits=True)  # what acting uses: the same numbers
+        assert torch.equal(lean.logits, out.logits) and all(torch.equal(a, b) for a, b in zip(lean.state, out.state))
+        assert lean.value is None and lean.q1 is None and lean.q2 is None and lean.aux == {}
         acted.append(out)
         state = out.state
         valid.append(live.copy())

@@ -83,6 +83,30 @@ def test_tree_mask_sees_exactly_ancestors_and_descendants():
     assert dense[1, 2] and dense[N + 0, N + 1]
 
 
+def test_cached_instruction_keys_and_values_equal_projecting_them_every_step():
+    """language_update="cls": encode_language caches the instruction tokens' keys and values of every
+    cross-modal layer; acting with them equals the definition, which projects [CLS; tokens] each step."""
+    from vlndist.models.core import masked_logits
+
+    m, x = model(), make_inputs()
+    lang = language(m)
+    assert set(lang.extra) == {"vis_kv0", "cls_kv0", "vis_kv1", "cls_kv1"}
+    with torch.no_grad():
+        got = m.act(lang, None, x).logits
+        vis, allowed, exist, first = m._visual_tokens(x)
+        rest, cls = lang.tokens[:, 1:], lang.tokens[:, :1]
+        cls_self = torch.cat([torch.ones_like(lang.mask[:, :1]), lang.mask[:, 1:]], 1)[:, None, :]
+        to_txt = lang.mask[:, None, :].expand(-1, vis.shape[1], -1)
+        for vl, tl in zip(m.vis_layers, m.txt_layers):
+            vis_new = vl(vis, allowed, torch.cat([cls, rest], 1), to_txt)  # both streams read the last layer's
+            c = tl.norms[0](cls + tl.cross(cls, vis, exist[:, None, :]))
+            c = tl.norms[1](c + tl.self_attn(c, torch.cat([c, rest], 1), cls_self))
+            vis, cls = vis_new, tl.norms[2](c + tl.ff(c))
+        want = masked_logits(m.score(cls * vis[:, first:]).squeeze(-1), x.cand_mask)
+    assert torch.allclose(got, want, atol=1e-5) and torch.equal(torch.isinf(got), torch.isinf(want))
+    assert "vis_kv0" not in language(model(language_update="all")).extra  # "all" updates every token
+
+
 def test_swapping_sibling_branches_permutes_the_outputs():
     m, x = model(), make_inputs()
     lang = language(m)
@@ -169,6 +193,8 @@ def test_reevaluating_stored_episodes_matches_acting(default_world, space, kw):
         steps.append(obs)
         with torch.no_grad():
             acted.append(m.act(lang, None, build(obs)).logits)
+            lean = m.act(lang, None, build(obs), only_logits=True)  # what acting uses: the same logits
+        assert torch.equal(lean.logits, acted[-1]) and lean.value is None and lean.q1 is None
         valid.append(live.copy())
         a = (rng.random(4) * obs["num_candidates"]).astype(np.int64)
         a = np.where(live, a, obs["stop_index"])

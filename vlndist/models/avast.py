@@ -330,9 +330,11 @@ class AVAST(Policy):
         """The reparameterisation noise of this step: keyed by ``inputs.key`` (see :func:`keyed_normal`)."""
         return keyed_normal(inputs.key, self.config.latent, self.config.noise_seed).to(inputs.pano.dtype)
 
-    def act(self, language: Language, state, inputs: StepInputs) -> StepOutput:
-        """One decision per row (``inputs`` with leading dims (B,); ``state`` ``None`` = the start)."""
-        return self.step(language, state, inputs, self.posterior_noise(inputs) if self.stochastic else None)
+    def act(self, language: Language, state, inputs: StepInputs, only_logits: bool = False) -> StepOutput:
+        """One decision per row (``inputs`` with leading dims (B,); ``state`` ``None`` = the start).
+        ``only_logits``: the logits and the new state only (no prior, decoder, value or Q heads)."""
+        noise = self.posterior_noise(inputs) if self.stochastic else None
+        return self.step(language, state, inputs, noise, only_logits)
 
     @property
     def stochastic(self) -> bool:
@@ -355,9 +357,11 @@ class AVAST(Policy):
         aux = {k: torch.stack([o.aux[k] for o in outs], dim=1) for k in outs[0].aux} if outs else {}
         return StepOutput(stack("logits"), stack("value"), stack("q1"), stack("q2"), state, aux)
 
-    def step(self, language: Language, state, inputs: StepInputs, noise: torch.Tensor | None) -> StepOutput:
+    def step(self, language: Language, state, inputs: StepInputs, noise: torch.Tensor | None,
+             only_logits: bool = False) -> StepOutput:
         """Eqs. 2-4 and 7-11 for one step; ``noise`` (B, latent): the reparameterisation noise (AVAST in
-        training mode), ``None``: use the posterior mean."""
+        training mode), ``None``: use the posterior mean. ``only_logits``: leave out what only the learner
+        uses (the prior and KL, Eq. 9; the likelihood, Eq. 11; the value and Q heads)."""
         c = self.config
         h_prev, c_prev = self.initial_state(language) if state is None else state
         pano = self.feat_drop(inputs.pano) if c.feature_dropout > 0 else inputs.pano
@@ -366,18 +370,13 @@ class AVAST(Policy):
         obs = torch.cat([ev_feat, tile_angle(ev_angle, c.angle_reps), e_p], dim=-1)  # [e^v; e^p]
         B, C = inputs.cand_mask.shape
         if self.variational:
-            mu_p, lv_p = self.prior(h_prev).chunk(2, dim=-1)  # Eq. 9
             mu_q, lv_q = self.posterior(torch.cat([obs, h_prev], dim=-1)).chunk(2, dim=-1)  # Eq. 10
-            lv_p, lv_q = bounded_logvar(lv_p), bounded_logvar(lv_q)
+            lv_q = bounded_logvar(lv_q)
             s_tau = mu_q if noise is None else mu_q + torch.exp(0.5 * lv_q) * noise  # reparameterisation
             h, cell = self.g_tau(torch.cat([obs, s_tau], dim=-1), (h_prev, c_prev))  # Eq. 8
-            kl = gaussian_kl(mu_q, lv_q, mu_p, lv_p)  # KL(q || p): see the module doc
-            recon_logp, recon_mask = self.intention_logp(s_tau, h_prev, inputs)  # Eq. 11
         else:
             h, cell = self.g_tau(obs, (h_prev, c_prev))  # Eq. 7
             s_tau = h
-            kl = h.new_zeros(B)
-            recon_logp, recon_mask = h.new_zeros(B, C), torch.zeros_like(inputs.cand_mask)
         s_u = self.summarise(language, h)  # Eq. 4
         belief = torch.cat([s_u, s_tau], dim=-1)  # s_t = [s^u; s^tau]
         if c.dropout > 0:
@@ -385,6 +384,15 @@ class AVAST(Policy):
         emb = self.candidate_embeddings(inputs)
         scores = (emb @ self.policy_proj(belief).unsqueeze(-1)).squeeze(-1)
         logits = masked_logits(scores, inputs.cand_mask)
+        if only_logits:
+            return StepOutput(logits, None, None, None, (h, cell), {})
+        if self.variational:
+            mu_p, lv_p = self.prior(h_prev).chunk(2, dim=-1)  # Eq. 9
+            kl = gaussian_kl(mu_q, lv_q, mu_p, bounded_logvar(lv_p))  # KL(q || p): see the module doc
+            recon_logp, recon_mask = self.intention_logp(s_tau, h_prev, inputs)  # Eq. 11
+        else:
+            kl = h.new_zeros(B)
+            recon_logp, recon_mask = h.new_zeros(B, C), torch.zeros_like(inputs.cand_mask)
         value = self.value_head(belief).squeeze(-1)
         q1 = self.q1_head(belief, emb).masked_fill(~inputs.cand_mask, 0.0)
         q2 = self.q2_head(belief, emb).masked_fill(~inputs.cand_mask, 0.0)

@@ -5,9 +5,11 @@ A policy is a ``torch.nn.Module`` with:
 - ``encode_language(tokens, lengths) -> Language``: the instruction, encoded once per episode (cached by
   the caller and passed to every step);
 - ``initial_state(language) -> state``: the recurrent state at the start (``None`` for stateless models);
-- ``act(language, state, inputs) -> StepOutput``: one decision for a batch: logits over the candidates
-  (masked entries at -inf), a value estimate, twin Q values over the candidates (SAC-discrete), the new
-  state and model-specific auxiliary terms;
+- ``act(language, state, inputs, only_logits=False) -> StepOutput``: one decision for a batch: logits over
+  the candidates (masked entries at -inf), a value estimate, twin Q values over the candidates
+  (SAC-discrete), the new state and model-specific auxiliary terms; with ``only_logits`` (what acting
+  needs: rollout workers, evaluation, the HTTP endpoint) only the logits and the new state, the rest left
+  out (``None`` / ``{}``), which saves the heads the learner alone uses;
 - ``evaluate(language, inputs, valid) -> StepOutput``: every step of stored episodes at once
   (inputs with leading dims (B, T), ``valid`` (B, T)), with gradients: what the learner trains on;
 - ``save(path, vocab)`` / ``load_policy(path)``: weights as safetensors plus a JSON of the config and the
@@ -99,7 +101,7 @@ class Policy(nn.Module):
     def initial_state(self, language: Language):
         return None
 
-    def act(self, language: Language, state, inputs: StepInputs) -> StepOutput:
+    def act(self, language: Language, state, inputs: StepInputs, only_logits: bool = False) -> StepOutput:
         raise NotImplementedError
 
     def evaluate(self, language: Language, inputs: StepInputs, valid: torch.Tensor) -> StepOutput:

@@ -20,7 +20,9 @@ Per step, the language stream is updated either for every token (``language_upda
 exactly) or only for the CLS token (``"cls"``, the default): CLS still cross-attends to the visual stream
 and self-attends over the cached instruction tokens, and it is the only language output the policy reads,
 so the other tokens' per-step updates only matter through the next layer's visual cross-attention. This
-halves the cost of a decision on CPU; the ablation is a flag.
+halves the cost of a decision on CPU; the ablation is a flag. With ``"cls"`` the other tokens are fixed
+for the episode, so their keys and values in every cross-modal layer are computed once, in
+``encode_language``, and kept in ``Language.extra``.
 
 Flags reproduce Table 2's ablations: ``depth_embedding`` (off: position embeddings by node creation order),
 ``tree_attention`` (off: dense attention over the same tokens); both off is the paper's "w/o both".
@@ -125,11 +127,14 @@ class _Attention(nn.Module):
         self.heads, self.dropout = heads, dropout
         self.q, self.kv, self.out = nn.Linear(h, h), nn.Linear(h, 2 * h), nn.Linear(h, h)
 
-    def forward(self, x, ctx, allowed):
+    def forward(self, x, ctx, allowed, kv_rest=None):
+        """``kv_rest`` (B, L, 2H): the keys and values of context tokens 1.. computed before (column 0 is
+        ignored): ``ctx`` is then the context's token 0 alone, projected here."""
         B, Lq, H = x.shape
         h = self.heads
         q = self.q(x).view(B, Lq, h, H // h).transpose(1, 2)
-        k, v = self.kv(ctx).view(B, ctx.shape[1], 2, h, H // h).permute(2, 0, 3, 1, 4)
+        kv = self.kv(ctx) if kv_rest is None else torch.cat([self.kv(ctx), kv_rest[:, 1:]], dim=1)
+        k, v = kv.view(B, kv.shape[1], 2, h, H // h).permute(2, 0, 3, 1, 4)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed[:, None], dropout_p=self.dropout if self.training else 0.0)
         return self.out(y.transpose(1, 2).reshape(B, Lq, H))
 
@@ -145,13 +150,14 @@ class _Block(nn.Module):
         self.norms = nn.ModuleList(nn.LayerNorm(h) for _ in range(3 if cross else 2))
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x, self_mask, ctx=None, ctx_mask=None, self_ctx=None):
+    def forward(self, x, self_mask, ctx=None, ctx_mask=None, ctx_kv=None, self_kv=None):
+        """``ctx_kv`` / ``self_kv``: cached keys and values of the context's / the self-attention's tokens
+        after the first (see :meth:`_Attention.forward`); with ``self_kv``, ``x`` is that first token."""
         i = 0
         if self.cross is not None:
-            x = self.norms[i](x + self.drop(self.cross(x, ctx, ctx_mask)))
+            x = self.norms[i](x + self.drop(self.cross(x, ctx, ctx_mask, ctx_kv)))
             i += 1
-        sc = x if self_ctx is None else torch.cat([x, self_ctx], dim=1)
-        x = self.norms[i](x + self.drop(self.self_attn(x, sc, self_mask)))
+        x = self.norms[i](x + self.drop(self.self_attn(x, x, self_mask, self_kv)))
         return self.norms[i + 1](x + self.drop(self.ff(x)))
 
 
@@ -193,7 +199,11 @@ class TreeTransformer(Policy):
         allowed = mask[:, None, :].expand(-1, L, L) | torch.eye(L, dtype=torch.bool, device=tokens.device)
         for layer in self.lang_layers:
             x = layer(x, allowed)
-        return Language(tokens=x, mask=mask, summary=x[:, 0])
+        extra = {}
+        if self.config.language_update == "cls":  # the instruction tokens stay fixed through the episode:
+            for i, (vl, tl) in enumerate(zip(self.vis_layers, self.txt_layers)):  # their keys and values too
+                extra[f"vis_kv{i}"], extra[f"cls_kv{i}"] = vl.cross.kv(x), tl.self_attn.kv(x)
+        return Language(tokens=x, mask=mask, summary=x[:, 0], extra=extra)
 
     # --- one decision ---------------------------------------------------------------------------------
     def _angle(self, a: torch.Tensor) -> torch.Tensor:
@@ -244,7 +254,7 @@ class TreeTransformer(Policy):
         exist = torch.cat([x.node_mask, x.cand_mask], dim=1)
         return self.visual_norm(tokens), allowed, exist, N
 
-    def act(self, language: Language, state, inputs: StepInputs) -> StepOutput:
+    def act(self, language: Language, state, inputs: StepInputs, only_logits: bool = False) -> StepOutput:
         vis, vis_allowed, vis_exist, first = self._visual_tokens(inputs)
         txt, txt_mask = language.tokens, language.mask
         Lt, M = txt.shape[1], vis.shape[1]
@@ -257,16 +267,18 @@ class TreeTransformer(Policy):
                 vis, txt = vl(vis, vis_allowed, txt, to_txt), tl(txt, txt_self, vis, to_vis)
             cls = txt[:, 0]
         else:
-            rest, cls_tok = txt[:, 1:], txt[:, :1]
+            # only CLS changes: the other tokens' keys and values come from the per-episode cache
+            cls_tok = txt[:, :1]
             cls_self = torch.cat([torch.ones_like(txt_mask[:, :1]), txt_mask[:, 1:]], dim=1)[:, None, :]
-            for vl, tl in zip(self.vis_layers, self.txt_layers):
-                now = torch.cat([cls_tok, rest], dim=1)
-                vis, cls_tok = (vl(vis, vis_allowed, now, to_txt),
-                                tl(cls_tok, cls_self, vis, vis_exist[:, None, :], self_ctx=rest))
+            for i, (vl, tl) in enumerate(zip(self.vis_layers, self.txt_layers)):
+                vis, cls_tok = (vl(vis, vis_allowed, cls_tok, to_txt, ctx_kv=language.extra[f"vis_kv{i}"]),
+                                tl(cls_tok, cls_self, vis, vis_exist[:, None, :], self_kv=language.extra[f"cls_kv{i}"]))
             cls = cls_tok[:, 0]
         cand = vis[:, first:]
         fused = cls[:, None, :] * cand
         logits = masked_logits(self.score(fused).squeeze(-1), inputs.cand_mask)
+        if only_logits:
+            return StepOutput(logits, None, None, None, None, {})
         q1 = self.q1_head(fused).squeeze(-1).masked_fill(~inputs.cand_mask, 0.0)
         q2 = self.q2_head(fused).squeeze(-1).masked_fill(~inputs.cand_mask, 0.0)
         value = self.value_head(cls).squeeze(-1)

@@ -253,7 +253,7 @@ class Engine:
             lang = self._language([it.tokens for it in items])
             states = [it.state if it.state is not None else self.policy.initial_state(lang.select(slice(i, i + 1)))
                       for i, it in enumerate(items)]
-            out = self.policy.act(lang, _cat_state(states), self._batch_inputs(items))
+            out = self.policy.act(lang, _cat_state(states), self._batch_inputs(items), only_logits=True)
             logits = out.logits.float().numpy()
             width = [it.inputs.cand_mask.shape[1] if it.inputs is not None else candidate_width(it.obs["action_mask"])
                      for it in items]
