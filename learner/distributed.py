@@ -30,8 +30,8 @@ from vlndist.algos.dagger import DAggerConfig
 from vlndist.data.paths import atomic_write_bytes
 
 from .config import TrainConfig
-from .local import (MODE, Tracker, _eval_metrics, default_run_dir, load_checkpoint, prepare_run, record_evaluation,
-                    save_checkpoint)
+from .local import (MODE, REPLAYED, Tracker, _eval_metrics, default_run_dir, load_checkpoint, prepare_run,
+                    record_evaluation, save_checkpoint)
 
 STALL_S = float(os.environ.get("VLNDIST_STALL_S", "600"))  # no fragment for this long: the run stops
 
@@ -437,15 +437,15 @@ class _Driver:
                                       decay_iterations=max(1, phase.updates))
                 beta = dagger.beta_at(u) if phase.algo == "dagger" else 0.0
                 rollouts.start(MODE[phase.algo], beta, k)
-                if phase.algo == "sac" and replay is None:
+                if phase.algo in REPLAYED and replay is None:
                     replay = self._make_replay(make_replay_server, replay_actor_name, counters, replay_snapshot, pool)
                 batch = rollouts.gather(config.batch_episodes, learner.version)
                 records = [r for _, r, _ in batch]
                 lag = float(np.mean([learner.version - v for v, _, _ in batch]))
-                if phase.algo == "sac":
+                if phase.algo in REPLAYED:
                     held = replay.extend(records)
                     sampled = replay.sample(config.batch_episodes)
-                    stats = learner.update(sampled.records, "sac", demo=sampled.is_demo)
+                    stats = learner.update(sampled.records, phase.algo, demo=sampled.is_demo)
                     stats["replay/size"] = held["steps"]
                 else:
                     stats = learner.update(records, phase.algo)

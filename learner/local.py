@@ -44,6 +44,10 @@ class _Null:
         pass
 
 MODE = {"bc": "teacher", "dagger": "dagger", "reinforce": "sample", "sac": "sample"}
+# algorithms that train on samples of the recurrent replay rather than on the newest rollouts alone:
+# SAC-discrete (off-policy), and DAgger, whose aggregated dataset D <- D u D_i (Ross et al. 2011, Alg. 3.1)
+# is the replay of every oracle-labelled episode so far (FIFO at replay_capacity steps)
+REPLAYED = ("sac", "dagger")
 
 
 def resolve_data(config: TrainConfig) -> Path:
@@ -357,7 +361,7 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
             t_roll = time.time()
             episodes = worker.run(config.batch_episodes, MODE[phase.algo], beta=beta)[: config.batch_episodes]
             t_learn = time.time()
-            if phase.algo == "sac":
+            if phase.algo in REPLAYED:
                 if replay is None:
                     replay = RecurrentReplay(config.replay_capacity, demo_capacity_steps=config.replay_capacity,
                                              demo_ratio=config.demo_ratio if config.demo_episodes else 0.0,
@@ -367,7 +371,7 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
                         replay.add(dataclasses.replace(demo.record, is_demo=True))
                 replay.extend([e.record for e in episodes])
                 batch = replay.sample_episodes(config.batch_episodes)
-                stats = learner.update(batch.records, "sac", demo=batch.is_demo)
+                stats = learner.update(batch.records, phase.algo, demo=batch.is_demo)
                 stats["replay/size"] = replay.size.steps
             else:
                 stats = learner.update([e.record for e in episodes], phase.algo)

@@ -62,6 +62,9 @@ def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(tmp_path):
     ra.load_snapshot(whole / "checkpoints" / "step-12" / "replay.msgpack")
     rb.load_snapshot(cut / "checkpoints" / "step-12" / "replay.msgpack")
     assert ra.size == rb.size and ra.size.demo_episodes == 8
+    # DAgger trains on the aggregated dataset, the replay: it holds the 3 DAgger updates' 3 x 8 labelled
+    # episodes as well as the 6 SAC updates' 6 x 8
+    assert ra.size.episodes - ra.size.demo_episodes == (3 + 6) * 8
     assert list(ra.records()) == list(rb.records()) and list(ra.records(demo=True)) == list(rb.records(demo=True))
     assert json.loads((whole / "eval" / "val_seen" / "metrics.json").read_text()) == \
            json.loads((cut / "eval" / "val_seen" / "metrics.json").read_text())
