@@ -2,8 +2,9 @@
 
     python benchmarks/policy_speed.py [--threads 2] [--seconds 2]
 
-For every model: parameter count; decisions/s of one acting step (language cached, inputs built beforehand)
-at B = 1 and 64; the env's steps/s at the same B and action space (so the env's share of a rollout step
+For every model: parameter count; decisions/s of one acting step (language cached, inputs built beforehand,
+``act(..., only_logits=True)`` as rollout workers, evaluation and the endpoint call it; beside it the same
+step with the value, twin Q and auxiliary heads the learner needs) at B = 1 and 64; the env's steps/s at the same B and action space (so the env's share of a rollout step
 shows); the model's FLOPs per decision (counted by torch.utils.flop_counter on one step) times decisions/s,
 as a fraction of a plain fp32 matmul's FLOP/s measured in the same run. Observations come from the default
 synthetic world (generated into a temporary directory) with the ``objects`` features.
@@ -88,9 +89,11 @@ def main() -> None:
                 with torch.inference_mode():
                     lang = policy.encode_language(tokens, (tokens != 0).sum(1))
                     state = policy.initial_state(lang)
-                    per_call = timed(lambda: policy.act(lang, state, x), args.seconds)
+                    # acting (rollouts, evaluation, serving) asks for the logits and the new state only
+                    per_call = timed(lambda: policy.act(lang, state, x, only_logits=True), args.seconds)
+                    full_call = timed(lambda: policy.act(lang, state, x), args.seconds / 2)
                     with FlopCounterMode(display=False) as fc:
-                        policy.act(lang, state, x)
+                        policy.act(lang, state, x, only_logits=True)
                 build_s = timed(lambda: build(obs), args.seconds / 2)
                 u = rng.random((4096, B))
                 k = [0]
@@ -102,11 +105,13 @@ def main() -> None:
                 env_s = timed(env_step, args.seconds / 2)
                 flops = fc.get_total_flops() / B
                 dps = B / per_call
-                rows.append((label, space, B, params, dps, B / build_s, B / env_s, flops, flops * dps / peak))
-        print("| model | space | B | parameters | decisions/s | input build/s | env steps/s | MFLOP/decision | of matmul FLOP/s |")
-        print("|---|---|---|---|---|---|---|---|---|")
-        for label, space, B, params, dps, bps, eps, flops, frac in rows:
-            print(f"| {label} | {space} | {B} | {params:,} | {dps:,.0f} | {bps:,.0f} | {eps:,.0f} | "
+                rows.append((label, space, B, params, dps, B / full_call, B / build_s, B / env_s, flops,
+                             flops * dps / peak))
+        print("| model | space | B | parameters | decisions/s | with all heads | input build/s | env steps/s | "
+              "MFLOP/decision | of matmul FLOP/s |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for label, space, B, params, dps, full, bps, eps, flops, frac in rows:
+            print(f"| {label} | {space} | {B} | {params:,} | {dps:,.0f} | {full:,.0f} | {bps:,.0f} | {eps:,.0f} | "
                   f"{flops / 1e6:.1f} | {frac:.1%} |")
 
 
