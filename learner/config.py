@@ -29,12 +29,15 @@ class Phase:
     updates: int
     beta0: float = 1.0  # DAgger: probability of the teacher's action at the first update
     beta_min: float = 0.0
+    lr: float = 0.0  # the policy's learning rate in this phase; 0: the config's lr
 
     def __post_init__(self):
         if self.algo not in ALGOS:
             raise ValueError(f"phase algo={self.algo!r} is invalid: expected one of {', '.join(ALGOS)}")
         if not isinstance(self.updates, int) or self.updates < 0:
             raise ValueError(f"phase updates={self.updates!r} is invalid: expected an int >= 0")
+        if isinstance(self.lr, bool) or not isinstance(self.lr, (int, float)) or not 0 <= self.lr < 1:
+            raise ValueError(f"phase lr={self.lr!r} is invalid: expected a number in [0, 1) (0: the config's lr)")
 
 
 @dataclass

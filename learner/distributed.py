@@ -436,6 +436,7 @@ class _Driver:
                 dagger = DAggerConfig(beta0=phase.beta0, beta_min=phase.beta_min, schedule="linear",
                                       decay_iterations=max(1, phase.updates))
                 beta = dagger.beta_at(u) if phase.algo == "dagger" else 0.0
+                learner.set_lr(phase.lr or config.lr)
                 rollouts.start(MODE[phase.algo], beta, k)
                 if phase.algo in REPLAYED and replay is None:
                     replay = self._make_replay(make_replay_server, replay_actor_name, counters, replay_snapshot, pool)

@@ -160,6 +160,11 @@ class Learner:
         self.policy.eval()
         return stats
 
+    def set_lr(self, lr: float) -> None:
+        """The policy optimiser's learning rate from now on (a phase may set its own)."""
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+
     def weights(self) -> dict:
         """The policy's state dict as CPU tensors (copies)."""
         return _cpu(self.policy.state_dict())

@@ -105,6 +105,20 @@ def test_bad_config_values_are_named(tmp_path):
         load_config(ROOT / "configs" / "smoke.yaml", ["feature_weighting=count"])
 
 
+def test_a_phase_may_set_its_own_learning_rate(tmp_path):
+    import torch
+
+    with pytest.raises(ValueError, match="phase lr=-0.1 is invalid"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 3, lr: -0.1}]"])
+    config = load_config(ROOT / "configs" / "smoke.yaml", [
+        "phases=[{algo: bc, updates: 2, lr: 0.02}, {algo: reinforce, updates: 1}]", "checkpoint_every=1",
+        "eval_every=3", "eval_splits=[]", "time_budget_s=0"])
+    train(config, tmp_path / "run", quiet=True)
+    lr = lambda step: torch.load(tmp_path / "run" / "checkpoints" / f"step-{step}" / "optimizer.pt",  # noqa: E731
+                                 weights_only=True)["optimizer"]["param_groups"][0]["lr"]
+    assert lr(2) == 0.02 and lr(3) == config.lr == 0.001
+
+
 def test_object_feature_options_follow_the_config(default_world):
     from learner.local import object_feature_options
     from vlndist.data import DataDir
