@@ -114,8 +114,10 @@ def test_a_phase_may_set_its_own_learning_rate(tmp_path):
         "phases=[{algo: bc, updates: 2, lr: 0.02}, {algo: reinforce, updates: 1}]", "checkpoint_every=1",
         "eval_every=3", "eval_splits=[]", "time_budget_s=0"])
     train(config, tmp_path / "run", quiet=True)
-    lr = lambda step: torch.load(tmp_path / "run" / "checkpoints" / f"step-{step}" / "optimizer.pt",  # noqa: E731
-                                 weights_only=True)["optimizer"]["param_groups"][0]["lr"]
+    def lr(step):
+        path = tmp_path / "run" / "checkpoints" / f"step-{step}" / "optimizer.pt"
+        return torch.load(path, weights_only=True)["optimizer"]["param_groups"][0]["lr"]
+
     assert lr(2) == 0.02 and lr(3) == config.lr == 0.001
 
 
