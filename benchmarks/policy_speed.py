@@ -4,8 +4,8 @@
 
 For every model: parameter count; decisions/s of one acting step (language cached, inputs built beforehand,
 ``act(..., only_logits=True)`` as rollout workers, evaluation and the endpoint call it; beside it the same
-step with the value, twin Q and auxiliary heads the learner needs) at B = 1 and 64; the env's steps/s at the same B and action space (so the env's share of a rollout step
-shows); the model's FLOPs per decision (counted by torch.utils.flop_counter on one step) times decisions/s,
+step with the value, twin Q and auxiliary heads the learner needs) at B = 1 and 64; the env's steps/s at
+the same B and action space (so the env's share of a rollout step shows); the model's FLOPs per decision (counted by torch.utils.flop_counter on one step) times decisions/s,
 as a fraction of a plain fp32 matmul's FLOP/s measured in the same run. Observations come from the default
 synthetic world (generated into a temporary directory) with the ``objects`` features.
 """

@@ -177,8 +177,8 @@ class FeatureStore:
         if not files:
             raise DataError(objects_dir, "no object annotation files")
         h = hashlib.blake2b(digest_size=10)
-        key = [dim, room_prefix, sorted((vocab or {}).items()), _CACHE_VERSION] + ([weighting] if weighting != "area" else [])
-        h.update(json.dumps(key).encode())
+        key = [dim, room_prefix, sorted((vocab or {}).items()), _CACHE_VERSION]
+        h.update(json.dumps(key + ([weighting] if weighting != "area" else [])).encode())  # old caches stay valid
         for f in files:
             st = f.stat()
             h.update(f"{f.name}:{st.st_size}:{st.st_mtime_ns};".encode())
