@@ -437,8 +437,6 @@ def test_ray_serve_from_deploy_config(run_dir, episode, monkeypatch):
 
     monkeypatch.setenv("VLNDIST_API_TOKEN", TOKEN)
     monkeypatch.delenv("VLNDIST_STATE_SECRET", raising=False)  # the builder makes one for every replica
-    # the proxy's readiness check (5 s by default, 3 tries) can miss on a loaded 2-core machine
-    monkeypatch.setenv("RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S", "30")
     cfg = yaml.safe_load((REPO / "deploy" / "serve.yaml").read_text())
     spec = cfg["applications"][0]
     assert spec["import_path"] == "vlndist.serve.ray_app:build_app"
