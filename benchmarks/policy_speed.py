@@ -5,8 +5,9 @@
 For every model: parameter count; decisions/s of one acting step (language cached, inputs built beforehand,
 ``act(..., only_logits=True)`` as rollout workers, evaluation and the endpoint call it; beside it the same
 step with the value, twin Q and auxiliary heads the learner needs) at B = 1 and 64; the env's steps/s at
-the same B and action space (so the env's share of a rollout step shows); the model's FLOPs per decision (counted by torch.utils.flop_counter on one step) times decisions/s,
-as a fraction of a plain fp32 matmul's FLOP/s measured in the same run. Observations come from the default
+the same B and action space (so the env's share of a rollout step shows); the model's FLOPs per decision
+(counted by torch.utils.flop_counter on one step, the CPU attention kernel included) times decisions/s, as a
+fraction of a plain fp32 matmul's FLOP/s measured in the same run. Observations come from the default
 synthetic world (generated into a temporary directory) with the ``objects`` features.
 """
 
@@ -20,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -53,6 +54,16 @@ def timed(fn, seconds: float) -> float:
             n += 1
         best = min(best, (time.perf_counter() - t0) / n)
     return best
+
+
+def _cpu_sdpa_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+    """The CPU kernel of ``scaled_dot_product_attention`` has no formula in torch's FLOP counter (the CUDA
+    ones do): count it the same way, QK^T and the weighted sum of V."""
+    return sdpa_flop_count(query_shape, key_shape, value_shape)
+
+
+# counted like torch's own formula for the CUDA kernels, so a step's attention is not left out of its FLOPs
+FLOP_FORMULAS = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa_flops}
 
 
 def matmul_flops(seconds: float, n: int = 1024) -> float:
@@ -92,7 +103,7 @@ def main() -> None:
                     # acting (rollouts, evaluation, serving) asks for the logits and the new state only
                     per_call = timed(lambda: policy.act(lang, state, x, only_logits=True), args.seconds)
                     full_call = timed(lambda: policy.act(lang, state, x), args.seconds / 2)
-                    with FlopCounterMode(display=False) as fc:
+                    with FlopCounterMode(display=False, custom_mapping=FLOP_FORMULAS) as fc:
                         policy.act(lang, state, x, only_logits=True)
                 build_s = timed(lambda: build(obs), args.seconds / 2)
                 u = rng.random((4096, B))

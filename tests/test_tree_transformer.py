@@ -151,7 +151,8 @@ def test_each_flag_changes_exactly_what_it_names():
         assert not torch.allclose(base, m.act(lang, None, deeper).logits, atol=1e-4)
 
 
-@pytest.mark.parametrize("kw", [{}, {"depth_embedding": False, "tree_attention": False}, {"history": "sequence"}])
+@pytest.mark.parametrize("kw", [{}, {"depth_embedding": False, "tree_attention": False}, {"history": "sequence"},
+                                {"angle_features": "fourier"}])
 def test_every_parameter_gets_a_gradient(kw):
     m = model(**kw).train()
     x = make_inputs()
@@ -174,7 +175,7 @@ def test_save_then_load_gives_identical_outputs(tmp_path):
     assert vocab2.itos == vocab.itos and meta["model"] == "tree_transformer"
 
 
-@pytest.mark.parametrize("kw", [{}, {"history": "sequence"}])
+@pytest.mark.parametrize("kw", [{}, {"history": "sequence"}, {"angle_features": "fourier"}])
 @pytest.mark.parametrize("space", ["tree", "panoramic"])
 def test_reevaluating_stored_episodes_matches_acting(default_world, space, kw):
     data = DataDir(default_world[0])
@@ -234,3 +235,51 @@ def test_a_corrupt_saved_policy_is_an_error_naming_the_file(tmp_path):
     (tmp_path / "r" / "weights.safetensors").write_bytes((tmp_path / "s" / "weights.safetensors").read_bytes())
     with pytest.raises(DataError, match="weights do not match the model"):
         load_policy(tmp_path / "r")
+
+
+def test_tree_nodes_carry_the_turn_of_the_move_into_them(default_world):
+    """Node angles are turns: the heading of the move into a node relative to the move into its parent (the
+    episode's start heading for the root's children), so "turn left at the plant" can match a history node
+    whatever the house's orientation. Checked along teacher paths against headings from the positions."""
+    data = DataDir(default_world[0])
+    vocab = Vocabulary.build(e.instruction for e in data.episodes("train"))
+    env = BatchEnv(data, "val_unseen", 6, EnvConfig(action_space="tree"), vocab=vocab, autoreset=False)
+    build = InputBuilder(env.world, FeatureStore.open(data.root, "objects"))
+    obs = env.reset(seed=0)
+    start = obs["heading"].copy()
+    assert np.allclose(obs["start_heading"], start)
+    for _ in range(3):
+        obs, _, done, _ = env.step(env.teacher_actions())
+        if done.any():
+            break
+    x = build(obs)
+    pos = env.world.positions
+    for b in range(6):
+        vps = obs["tree_viewpoint"][b][:obs["tree_size"][b]]
+        heads = [np.arctan2(*(pos[vps[k]] - pos[vps[k - 1]])[:2]) for k in range(1, len(vps))]  # a path: node k's parent is k - 1
+        assert list(obs["tree_parent"][b][:len(vps)]) == [-1] + list(range(len(vps) - 1))
+        came = [start[b]] + heads[:-1]
+        turns = np.array(heads) - np.array(came)
+        got = x.node_angle[b, 1:len(vps)].numpy()
+        assert np.allclose(got[:, 0], np.sin(turns), atol=1e-5) and np.allclose(got[:, 1], np.cos(turns), atol=1e-5)
+        assert not x.node_angle[b, 0].any()  # the root was not moved into
+
+
+def test_angle_features_tiled_and_fourier_are_what_they_say():
+    """"tiled": the projection of R2R's 128-value feature (4 values tiled 32 times), computed without making
+    the tiled copy; "fourier": sin and cos of k x heading (k = 1..16) and of k x elevation (k = 1..4)."""
+    g = torch.Generator().manual_seed(0)
+    h, e = torch.rand(5, 3, generator=g) * 6.0 - 3.0, torch.rand(5, 3, generator=g) - 0.5
+    a = torch.stack([h.sin(), h.cos(), e.sin(), e.cos()], dim=-1)
+    with torch.no_grad():
+        m = model()
+        lin, norm = m.angle
+        assert torch.allclose(m._angle(a), norm(lin(a.repeat(1, 1, 32))), atol=1e-5)
+        m = model(angle_features="fourier")
+        lin, norm = m.angle
+        kh, ke = torch.arange(1, 17.0), torch.arange(1, 5.0)
+        f = torch.cat([(h[..., None] * kh).sin(), (h[..., None] * kh).cos(), (e[..., None] * ke).sin(),
+                       (e[..., None] * ke).cos()], dim=-1)
+        assert lin.in_features == 40 and torch.allclose(m._angle(a), norm(lin(f)), atol=1e-5)
+    with pytest.raises(ValueError, match="angle_features"):
+        TreeTransformerConfig(angle_features="polar")

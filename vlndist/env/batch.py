@@ -459,6 +459,7 @@ class BatchEnv:
             "episode": self.ep.copy(),
             "viewpoint": self.cur.copy(),
             "heading": self.heading.copy(),
+            "start_heading": self.ep_heading[self.ep],
             "candidates": cand,
             "candidate_from_node": src,
             "candidate_heading": rel.astype(np.float32),

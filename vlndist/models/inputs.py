@@ -18,7 +18,7 @@ import torch
 from ..data.features import FeatureStore
 from ..env.world import World
 
-OBS_FIELDS = ("viewpoint", "heading", "candidates", "candidate_from_node", "candidate_heading",
+OBS_FIELDS = ("viewpoint", "heading", "start_heading", "candidates", "candidate_from_node", "candidate_heading",
               "candidate_elevation", "action_mask", "stop_index", "pointer", "tree_size", "tree_parent",
               "tree_depth", "tree_viewpoint", "steps", "episode", "history", "history_len")
 
@@ -136,12 +136,17 @@ class InputBuilder:
         node_mask = np.arange(tvp.shape[-1]) < np.asarray(obs["tree_size"])[..., None]
         node_vp = np.maximum(tvp, 0)
         node_feat = np.where(node_mask[..., None], self.pooled[self.rows[node_vp]], 0.0)
-        # the move into each node: heading / elevation of parent -> node (root: zeros)
-        par_vp = np.take_along_axis(tvp, np.maximum(parent, 0), axis=-1)
+        # the move into each node as the turn it took: its heading relative to the move into the parent (for
+        # the root's children, to the episode's start heading), and its elevation; the root: zeros. World
+        # headings mean nothing across houses; turns are what instructions name ("turn left at the plant")
+        par = np.maximum(parent, 0)
+        par_vp = np.take_along_axis(tvp, par, axis=-1)
         d = w.positions[node_vp] - w.positions[np.maximum(par_vp, 0)]
         move_h = np.arctan2(d[..., 0], d[..., 1])
         move_e = np.arctan2(d[..., 2], np.hypot(d[..., 0], d[..., 1]))
-        node_angle = np.where((node_mask & (parent >= 0))[..., None], _sincos(move_h, move_e), 0.0)
+        start = np.asarray(obs["start_heading"], dtype=np.float64)[..., None] if "start_heading" in obs else 0.0
+        came = np.where(np.take_along_axis(parent, par, axis=-1) >= 0, np.take_along_axis(move_h, par, axis=-1), start)
+        node_angle = np.where((node_mask & (parent >= 0))[..., None], _sincos(move_h - came, move_e), 0.0)
         pose = _sincos(heading, np.zeros_like(heading))
         key = np.stack([np.asarray(obs["episode"]), np.asarray(obs["steps"])], axis=-1)
         hist = np.asarray(obs["history"])

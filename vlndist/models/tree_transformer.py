@@ -42,6 +42,7 @@ from .core import Language, Policy, StepOutput, masked_logits
 from .inputs import StepInputs
 
 ANGLE_TILE = 32  # (sin h, cos h, sin e, cos e) tiled to 128 values
+FOURIER_HEADING, FOURIER_ELEVATION = 16, 4  # frequencies of angle_features="fourier"
 
 
 @dataclass(frozen=True)
@@ -63,6 +64,10 @@ class TreeTransformerConfig:
     # object feature index d also enters through the embedding of its instruction word (``feature_words``),
     # so "stop by the toilet" and a view showing a toilet meet in one embedding from the first update
     object_words: bool = False
+    # how an angle (heading, elevation as sin/cos) enters: "tiled" (R2R's 128-value feature, linear in sin and
+    # cos) or "fourier" (sin/cos of k x heading for k = 1..16 and of k x elevation for k = 1..4), which makes
+    # the bands instructions name (slight left / left / around) linearly separable from the first layer
+    angle_features: str = "tiled"
 
     def __post_init__(self):
         for name in ("hidden", "heads", "ffn", "max_depth", "max_positions", "max_words"):
@@ -72,6 +77,8 @@ class TreeTransformerConfig:
             raise ValueError(f"TreeTransformerConfig.hidden ({self.hidden}) must be divisible by heads ({self.heads})")
         if self.history not in ("tree", "sequence"):
             raise ValueError(f"TreeTransformerConfig.history must be 'tree' or 'sequence', got {self.history!r}")
+        if self.angle_features not in ("tiled", "fourier"):
+            raise ValueError(f"TreeTransformerConfig.angle_features must be 'tiled' or 'fourier', got {self.angle_features!r}")
         if self.language_update not in ("cls", "all"):
             raise ValueError(f"TreeTransformerConfig.language_update must be 'cls' or 'all', got {self.language_update!r}")
         if not 0.0 <= self.feature_dropout < 1.0:
@@ -129,11 +136,20 @@ class _Attention(nn.Module):
 
     def forward(self, x, ctx, allowed, kv_rest=None):
         """``kv_rest`` (B, L, 2H): the keys and values of context tokens 1.. computed before (column 0 is
-        ignored): ``ctx`` is then the context's token 0 alone, projected here."""
+        ignored): ``ctx`` is then the context's token 0 alone, projected here; with ``ctx=None`` all of
+        ``kv_rest`` is used (every context token was computed before)."""
         B, Lq, H = x.shape
         h = self.heads
-        q = self.q(x).view(B, Lq, h, H // h).transpose(1, 2)
-        kv = self.kv(ctx) if kv_rest is None else torch.cat([self.kv(ctx), kv_rest[:, 1:]], dim=1)
+        if ctx is x and kv_rest is None:  # self-attention: one (H, 3H) projection instead of two
+            qkv = F.linear(x, torch.cat([self.q.weight, self.kv.weight]), torch.cat([self.q.bias, self.kv.bias]))
+            q, kv = qkv[..., :H], qkv[..., H:]
+        else:
+            q = self.q(x)
+            if ctx is None:
+                kv = kv_rest
+            else:
+                kv = self.kv(ctx) if kv_rest is None else torch.cat([self.kv(ctx), kv_rest[:, 1:]], dim=1)
+        q = q.view(B, Lq, h, H // h).transpose(1, 2)
         k, v = kv.view(B, kv.shape[1], 2, h, H // h).permute(2, 0, 3, 1, 4)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed[:, None], dropout_p=self.dropout if self.training else 0.0)
         return self.out(y.transpose(1, 2).reshape(B, Lq, H))
@@ -175,7 +191,8 @@ class TreeTransformer(Policy):
         self.feat = nn.Sequential(nn.Linear(feature_dim, h), nn.LayerNorm(h))
         if c.object_words:
             self.register_buffer("feature_words", torch.zeros(feature_dim, dtype=torch.long))
-        self.angle = nn.Sequential(nn.Linear(4 * ANGLE_TILE, h), nn.LayerNorm(h))
+        angle_in = 2 * (FOURIER_HEADING + FOURIER_ELEVATION) if c.angle_features == "fourier" else 4 * ANGLE_TILE
+        self.angle = nn.Sequential(nn.Linear(angle_in, h), nn.LayerNorm(h))
         self.pano_query = nn.Linear(h, h)
         self.kind = nn.Embedding(3, h)  # tree node, candidate leaf, the current node
         # only what the configuration uses exists, so "every parameter gets a gradient" holds per variant
@@ -207,7 +224,18 @@ class TreeTransformer(Policy):
 
     # --- one decision ---------------------------------------------------------------------------------
     def _angle(self, a: torch.Tensor) -> torch.Tensor:
-        return self.angle(a.repeat(*([1] * (a.dim() - 1)), ANGLE_TILE))  # tiled as geometry.angle_feature
+        """The projection of the 128-value angle feature (the 4 values tiled 32 times, as
+        geometry.angle_feature): a linear map of the tiled vector is the map of the 4 values by the weight
+        summed over the tiles, so the tiled copy is never made."""
+        lin, norm = self.angle
+        if self.config.angle_features == "fourier":
+            kh = torch.arange(1, FOURIER_HEADING + 1, device=a.device, dtype=a.dtype)
+            ke = torch.arange(1, FOURIER_ELEVATION + 1, device=a.device, dtype=a.dtype)
+            hd = torch.atan2(a[..., :1], a[..., 1:2]) * kh
+            el = torch.atan2(a[..., 2:3], a[..., 3:4]) * ke
+            return norm(lin(torch.cat([hd.sin(), hd.cos(), el.sin(), el.cos()], dim=-1)))
+        w = lin.weight.view(lin.weight.shape[0], ANGLE_TILE, 4).sum(dim=1)
+        return norm(F.linear(a, w, lin.bias))
 
     def _features(self, f: torch.Tensor) -> torch.Tensor:
         y = self.feat[0](f)
@@ -271,7 +299,9 @@ class TreeTransformer(Policy):
             cls_tok = txt[:, :1]
             cls_self = torch.cat([torch.ones_like(txt_mask[:, :1]), txt_mask[:, 1:]], dim=1)[:, None, :]
             for i, (vl, tl) in enumerate(zip(self.vis_layers, self.txt_layers)):
-                vis, cls_tok = (vl(vis, vis_allowed, cls_tok, to_txt, ctx_kv=language.extra[f"vis_kv{i}"]),
+                # the first layer's CLS is the cached one too: all of its keys and values are in the cache
+                vis, cls_tok = (vl(vis, vis_allowed, None if i == 0 else cls_tok, to_txt,
+                                   ctx_kv=language.extra[f"vis_kv{i}"]),
                                 tl(cls_tok, cls_self, vis, vis_exist[:, None, :], self_kv=language.extra[f"cls_kv{i}"]))
             cls = cls_tok[:, 0]
         cand = vis[:, first:]
