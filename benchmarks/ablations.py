@@ -64,8 +64,10 @@ class Variant:
 
 # --- base configs: one per table family; every variant of a family shares phases, updates, lr, sizes -------
 FULL_BASES = {
-    # the quickstart job: BC, DAgger, REINFORCE (the reward matters in the REINFORCE phase)
-    "tree": ("configs/quickstart.yaml", ["time_budget_s=0", "eval_every=200", "checkpoint_every=100000"]),
+    # the quickstart job (BC, then REINFORCE at lr 1e-4, where the reward matters) with a fixed number of
+    # updates instead of its time budget: about what the quickstart fits in 780 s
+    "tree": ("configs/quickstart.yaml", ["time_budget_s=0", "eval_every=200", "checkpoint_every=100000",
+                                         "phases=[{algo: bc, updates: 1200}, {algo: reinforce, updates: 1000, lr: 0.0001}]"]),
     # AST/AVAST: BC (Table 1); Table 2 variants replace the phases with BC then RL (same for all four rows)
     "avast": ("configs/synthetic_ast_bc.yaml", ["time_budget_s=0", "phases=[{algo: bc, updates: 1500}]",
                                                 "eval_every=300", "checkpoint_every=100000"]),

@@ -1,7 +1,8 @@
 # The README's main job: a Tree-Transformer on the synthetic world in the tree action space, trained by
-# behaviour cloning with the teacher for the whole budget (DAgger in the tree space lowered SR at this budget:
-# docs/RESULTS.md). The world has 64 training houses (the default world's 16 are too few for the policy to
-# generalise to unseen houses). Object features share the instruction words' embeddings (object_words).
+# behaviour cloning with the teacher, then REINFORCE (tree-nDTW reward) at a tenth of the BC learning rate until
+# the time budget (at the BC rate, RL and DAgger after BC lowered SR; at 1e-4 REINFORCE raised val_unseen SR
+# 0.292 -> 0.335: docs/RESULTS.md). The world has 64 training houses (the default world's 16 are too few for the
+# policy to generalise to unseen houses). Object features share the instruction words' embeddings (object_words).
 name: quickstart
 data: synthetic
 synthetic_seed: 0
@@ -18,7 +19,8 @@ envs: 32
 batch_episodes: 32
 lr: 0.001
 phases:
-  - {algo: bc, updates: 3000}
+  - {algo: bc, updates: 1200}
+  - {algo: reinforce, updates: 5000, lr: 0.0001}
 eval_every: 400
 eval_limit: 192
 checkpoint_every: 500
