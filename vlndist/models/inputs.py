@@ -32,7 +32,8 @@ class StepInputs:
     from the node it leaves from), ``cand_angle`` (*, C, 4); ``cand_mask`` / ``stop_mask`` (*, C) bool;
     ``cand_node`` (*, C) the tree node each candidate leaves from (STOP: the pointer; pads: 0);
     ``node_feat`` (*, N, D) the mean panorama of each tree node's viewpoint; ``node_angle`` (*, N, 4) the
-    move into each node; ``tree_parent`` / ``tree_depth`` (*, N); ``node_mask`` (*, N) nodes that exist;
+    turn of the move into each node (its heading relative to the move into the parent, or to the start
+    heading), and its elevation; ``tree_parent`` / ``tree_depth`` (*, N); ``node_mask`` (*, N) nodes that exist;
     ``pointer`` (*,); ``pose`` (*, 4) the agent's absolute heading / elevation (sin, cos); ``key`` (*, 2)
     (episode, step) for models that draw noise; ``history`` (*, H) the tree node stood on at each time
     step so far, in time order (backtracks included), with ``history_mask`` (*, H)."""
@@ -144,7 +145,7 @@ class InputBuilder:
         d = w.positions[node_vp] - w.positions[np.maximum(par_vp, 0)]
         move_h = np.arctan2(d[..., 0], d[..., 1])
         move_e = np.arctan2(d[..., 2], np.hypot(d[..., 0], d[..., 1]))
-        start = np.asarray(obs["start_heading"], dtype=np.float64)[..., None] if "start_heading" in obs else 0.0
+        start = np.asarray(obs["start_heading"], dtype=np.float64)[..., None]
         came = np.where(np.take_along_axis(parent, par, axis=-1) >= 0, np.take_along_axis(move_h, par, axis=-1), start)
         node_angle = np.where((node_mask & (parent >= 0))[..., None], _sincos(move_h - came, move_e), 0.0)
         pose = _sincos(heading, np.zeros_like(heading))
