@@ -1,8 +1,9 @@
 # The README's main job: a Tree-Transformer on the synthetic world in the tree action space, trained by
 # behaviour cloning with the teacher, then REINFORCE (tree-nDTW reward) at a tenth of the BC learning rate until
-# the time budget (at the BC rate, RL and DAgger after BC lowered SR; at 1e-4 REINFORCE raised val_unseen SR
-# 0.292 -> 0.335: docs/RESULTS.md). The world has 64 training houses (the default world's 16 are too few for the
-# policy to generalise to unseen houses). Object features share the instruction words' embeddings (object_words).
+# the time budget (at the BC rate, RL and DAgger after BC lowered SR). Measured: val_unseen SR 0.335 against
+# 0.292 for BC over the whole budget, though the BC policy at update 1,200 alone scores 0.356 there: REINFORCE
+# helps the seen houses, not yet the unseen ones (docs/RESULTS.md). The world has 64 training houses (the default
+# world's 16 are too few for the policy to generalise). Object features share the instruction words' embeddings.
 name: quickstart
 data: synthetic
 synthetic_seed: 0
