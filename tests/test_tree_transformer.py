@@ -248,10 +248,10 @@ def test_tree_nodes_carry_the_turn_of_the_move_into_them(default_world):
     obs = env.reset(seed=0)
     start = obs["heading"].copy()
     assert np.allclose(obs["start_heading"], start)
-    for _ in range(3):
+    for _ in range(3):  # gold paths have at least 4 viewpoints: nobody stops within 3 teacher moves
         obs, _, done, _ = env.step(env.teacher_actions())
-        if done.any():
-            break
+        assert not done.any()
+    assert (obs["tree_size"] == 4).all()  # root + 3 moves in every row, so every row checks 3 turns
     x = build(obs)
     pos = env.world.positions
     for b in range(6):

@@ -224,9 +224,10 @@ class TreeTransformer(Policy):
 
     # --- one decision ---------------------------------------------------------------------------------
     def _angle(self, a: torch.Tensor) -> torch.Tensor:
-        """The projection of the 128-value angle feature (the 4 values tiled 32 times, as
-        geometry.angle_feature): a linear map of the tiled vector is the map of the 4 values by the weight
-        summed over the tiles, so the tiled copy is never made."""
+        """The projection of an angle (sin h, cos h, sin e, cos e). ``"tiled"``: of the 128-value angle feature
+        (the 4 values tiled 32 times, as geometry.angle_feature); a linear map of the tiled vector is the map
+        of the 4 values by the weight summed over the tiles, so the tiled copy is never made. ``"fourier"``:
+        of sin/cos of k x heading and k x elevation."""
         lin, norm = self.angle
         if self.config.angle_features == "fourier":
             kh = torch.arange(1, FOURIER_HEADING + 1, device=a.device, dtype=a.dtype)
