@@ -17,10 +17,10 @@ batch_episodes: 32
 lr: 0.001
 # REINFORCE at a tenth of the BC learning rate: at the BC rate (1e-3) it lowered the selection SR; at 1e-4 it
 # raised it from 0.247 (BC) to 0.320 in 1,000 updates and was still climbing (docs/RESULTS.md). The selection
-# SR of BC alone plateaus by update 1,000, so the rest of the hour goes to REINFORCE.
+# SR of BC alone plateaus by update 1,000, so the rest of the hour goes to REINFORCE (the budget ends it).
 phases:
   - {algo: bc, updates: 1000}
-  - {algo: reinforce, updates: 3000, lr: 0.0001}
+  - {algo: reinforce, updates: 8000, lr: 0.0001}
 eval_every: 500
 eval_limit: 300
 checkpoint_every: 500

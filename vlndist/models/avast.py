@@ -65,7 +65,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 
-from .core import Language, Policy, StepOutput, masked_logits
+from .core import Language, Policy, StepOutput, feature_dropout, masked_logits
 from .inputs import StepInputs
 
 TRACKERS = ("ast", "avast")
@@ -278,7 +278,6 @@ class AVAST(Policy):
         self.q1_head = QHead(belief_dim, c.cand_dim, c.head_hidden)
         self.q2_head = QHead(belief_dim, c.cand_dim, c.head_hidden)
         self.drop = nn.Dropout(c.dropout)
-        self.feat_drop = nn.Dropout(c.feature_dropout)
 
     # --- language ------------------------------------------------------------------------------------
     def encode_language(self, tokens: torch.Tensor, lengths: torch.Tensor) -> Language:
@@ -321,8 +320,7 @@ class AVAST(Policy):
     def candidate_embeddings(self, inputs: StepInputs) -> torch.Tensor:
         """(B, C, cand_dim): f_c([cand_feat; tile(cand_angle)]); STOP's is learned."""
         feat = inputs.cand_feat
-        if self.config.feature_dropout > 0:
-            feat = self.feat_drop(feat)
+        feat = feature_dropout(feat, self.config.feature_dropout, self.training)
         emb = self.cand_embed(feat, inputs.cand_angle)
         return torch.where(inputs.stop_mask.unsqueeze(-1), self.stop_embed, emb)
 
@@ -364,7 +362,7 @@ class AVAST(Policy):
         uses (the prior and KL, Eq. 9; the likelihood, Eq. 11; the value and Q heads)."""
         c = self.config
         h_prev, c_prev = self.initial_state(language) if state is None else state
-        pano = self.feat_drop(inputs.pano) if c.feature_dropout > 0 else inputs.pano
+        pano = feature_dropout(inputs.pano, c.feature_dropout, self.training)
         ev_feat, ev_angle = self.attend_views(h_prev, pano, inputs.view_angle)  # Eq. 2
         e_p = torch.tanh(self.f_p(None, inputs.pose))  # Eq. 3
         obs = torch.cat([ev_feat, tile_angle(ev_angle, c.angle_reps), e_p], dim=-1)  # [e^v; e^p]

@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .core import Language, Policy, StepOutput, masked_logits
+from .core import Language, Policy, StepOutput, feature_dropout, masked_logits
 from .inputs import StepInputs
 
 ANGLE_TILE = 32  # (sin h, cos h, sin e, cos e) tiled to 128 values
@@ -250,7 +250,7 @@ class TreeTransformer(Policy):
         c = self.config
         B, N = x.tree_parent.shape
         # the current panorama, attention-pooled with the pointer node as query, goes into the pointer node
-        fd = lambda f: F.dropout(f, c.feature_dropout, self.training) if c.feature_dropout else f  # noqa: E731
+        fd = lambda f: feature_dropout(f, c.feature_dropout, self.training)  # noqa: E731
         pano = self._features(fd(x.pano)) + self._angle(x.view_angle)
         nodes = self._features(fd(x.node_feat)) + self._angle(x.node_angle) + self.kind.weight[0]
         cur = F.one_hot(x.pointer, N).to(nodes.dtype)[..., None]
@@ -316,8 +316,21 @@ class TreeTransformer(Policy):
         return StepOutput(logits, value, q1, q2, None, {})
 
     def evaluate(self, language: Language, inputs: StepInputs, valid: torch.Tensor) -> StepOutput:
-        """Stateless given the tree: every step of every episode in one batched forward."""
+        """Stateless given the tree: every valid step of every episode in one batched forward. Only the valid
+        (episode, step) rows are computed (a batch is padded to its longest episode: about half its rows
+        under sampling); padding rows get zero scores at the candidates of their inputs (masked entries
+        -inf, as everywhere), zero values and Q, and no gradient."""
         B, T = inputs.lead
-        out = self.act(language.repeat_steps(T), None, inputs.flatten())
-        shape = lambda t: t.reshape((B, T) + tuple(t.shape[1:]))  # noqa: E731
-        return StepOutput(shape(out.logits), shape(out.value), shape(out.q1), shape(out.q2), None, {})
+        flat = inputs.flatten()
+        rows = valid.reshape(-1).nonzero().squeeze(1)
+        if rows.numel() == 0:
+            rows = rows.new_zeros(1)  # keep the graph (and the parameters' gradients) well-defined
+        out = self.act(language.select(torch.div(rows, T, rounding_mode="floor")), None, flat.select(rows))
+        mask = flat.cand_mask
+
+        def full(t: torch.Tensor, fill: torch.Tensor) -> torch.Tensor:
+            return fill.index_copy(0, rows, t).reshape((B, T) + tuple(t.shape[1:]))
+
+        zeros = out.q1.new_zeros(mask.shape)
+        return StepOutput(full(out.logits, masked_logits(zeros, mask)), full(out.value, out.value.new_zeros(B * T)),
+                          full(out.q1, zeros), full(out.q2, zeros), None, {})
