@@ -283,3 +283,67 @@ def test_angle_features_tiled_and_fourier_are_what_they_say():
         assert lin.in_features == 40 and torch.allclose(m._angle(a), norm(lin(f)), atol=1e-5)
     with pytest.raises(ValueError, match="angle_features"):
         TreeTransformerConfig(angle_features="polar")
+
+
+def test_evaluate_computes_only_the_valid_rows_and_matches_the_padded_forward():
+    """evaluate packs the valid (episode, step) rows: at those rows the logits, values, Q values and every
+    parameter's gradient equal acting on the whole padded (B * T) batch; padding rows are masked zeros."""
+    m = model()
+    B, T = 3, 4
+    steps = [make_inputs(seed=s) for s in range(B * T)]
+    x = StepInputs(**{f: torch.cat([getattr(s, f) for s in steps]).reshape((B, T) + getattr(steps[0], f).shape[1:])
+                      for f in StepInputs.__dataclass_fields__})
+    valid = torch.tensor([[True, True, True, False], [True, False, False, False], [True, True, True, True]])
+    g = torch.Generator().manual_seed(1)
+    tokens = torch.randint(4, 20, (B, 6), generator=g)
+    tokens[:, 0] = 2
+
+    def grads(fn):
+        m.zero_grad()
+        out = fn()
+        ok = valid[..., None] & x.cand_mask
+        (out.logits[ok].sum() + (out.value * valid).sum() + (out.q1 * ok).sum()).backward()
+        return out, {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
+
+    lang = lambda: m.encode_language(tokens, torch.full((B,), 6))  # noqa: E731
+    packed, g_packed = grads(lambda: m.evaluate(lang(), x, valid))
+
+    def padded():
+        out = m.act(lang().repeat_steps(T), None, x.flatten())
+        return type(out)(*(t.reshape((B, T) + t.shape[1:]) for t in (out.logits, out.value, out.q1, out.q2)))
+
+    full, g_full = grads(padded)
+    ok = valid[..., None] & x.cand_mask
+    assert torch.allclose(packed.logits[ok], full.logits[ok], atol=1e-5)
+    assert torch.allclose(packed.value[valid], full.value[valid], atol=1e-5)
+    assert torch.allclose(packed.q1[ok], full.q1[ok], atol=1e-5)
+    assert set(g_packed) == set(g_full)
+    for n in g_full:
+        assert torch.allclose(g_packed[n], g_full[n], atol=1e-5), n
+    pad = ~valid
+    assert (packed.value[pad] == 0).all() and (packed.q1[pad] == 0).all()
+    assert (packed.logits[pad][x.cand_mask[pad]] == 0).all() and torch.isinf(packed.logits[pad][~x.cand_mask[pad]]).all()
+
+
+@pytest.mark.parametrize("density", [0.01, 0.9])
+def test_feature_dropout_is_dropout_in_distribution(density):
+    """Sparse (object bag) and dense features: zeros stay zero, every non-zero is kept with probability
+    1 - p and scaled by 1 / (1 - p), independently; evaluation mode and p = 0 leave the input alone."""
+    from vlndist.models.core import feature_dropout
+
+    g = torch.Generator().manual_seed(0)
+    f = torch.rand(64, 36, 256, generator=g) * (torch.rand(64, 36, 256, generator=g) < density)
+    p = 0.2
+    torch.manual_seed(0)
+    out = feature_dropout(f, p, True)
+    nz = f != 0
+    assert (out[~nz] == 0).all()
+    kept = out[nz] != 0
+    assert torch.allclose(out[nz][kept], f[nz][kept] / (1 - p))
+    n = int(nz.sum())
+    assert abs(kept.float().mean().item() - (1 - p)) < 4 * ((p * (1 - p) / n) ** 0.5)
+    # independent draws: the keep rate of neighbouring non-zeros is the product of the rates
+    k = out.reshape(-1)[nz.reshape(-1)] != 0
+    both = (k[1:] & k[:-1]).float().mean().item()
+    assert abs(both - (1 - p) ** 2) < 0.02
+    assert feature_dropout(f, p, False) is f and feature_dropout(f, 0.0, True) is f

@@ -1,0 +1,105 @@
+"""Seconds per learner update (BC and REINFORCE) of a training config, with the Tree-Transformer's packed
+re-evaluation beside the padded one it replaced, measured side by side in one run.
+
+    python benchmarks/learner_speed.py [--config configs/r2r_tree_reinforce.yaml] [--threads 1] [--updates 8]
+                                       [--set key=value ...]
+
+The learner re-evaluates a batch of stored episodes in one forward. A batch is padded to its longest
+episode; the packed forward (``TreeTransformer.evaluate``) computes only the valid (episode, step) rows and
+draws feature dropout only for non-zero features, the padded one (the previous version, reproduced here)
+computed every row of the (B, T) batch and ran ``F.dropout`` on the whole feature tensors. For each
+algorithm the same episodes (teacher episodes for BC, episodes sampled from the initial policy for
+REINFORCE) are updated on with the two forwards in alternation; printed: the median seconds per update of
+each, their ratio, the share of valid rows, and the rollout's seconds per batch for scale. The default
+config is the R2R one (it needs the R2R data: ``VLNDIST_R2R_DIR`` or ``../shared/data/r2r``); ``--config
+configs/quickstart.yaml`` runs it on the synthetic world.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+import types
+from contextlib import contextmanager
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import vlndist.models.tree_transformer as tt  # noqa: E402
+from actors.rollout import RolloutWorker  # noqa: E402
+from learner.config import load_config  # noqa: E402
+from learner.local import MODE, prepare_run  # noqa: E402
+
+
+def padded_evaluate(self, language, inputs, valid):
+    """The previous ``TreeTransformer.evaluate``: every row of the padded (B, T) batch."""
+    B, T = inputs.lead
+    out = self.act(language.repeat_steps(T), None, inputs.flatten())
+    shape = lambda t: t.reshape((B, T) + tuple(t.shape[1:]))  # noqa: E731
+    return tt.StepOutput(shape(out.logits), shape(out.value), shape(out.q1), shape(out.q2), None, {})
+
+
+@contextmanager
+def padded(policy):
+    policy.evaluate = types.MethodType(padded_evaluate, policy)
+    packed_dropout = tt.feature_dropout
+    tt.feature_dropout = lambda f, p, training: F.dropout(f, p, training) if p else f
+    try:
+        yield
+    finally:
+        del policy.evaluate
+        tt.feature_dropout = packed_dropout
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default=str(ROOT / "configs" / "r2r_tree_reinforce.yaml"))
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--updates", type=int, default=8, help="timed updates per algorithm and forward")
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    config = load_config(args.config, args.overrides)
+    if config.model != "tree_transformer":
+        sys.exit(f"learner_speed: the config's model is {config.model}; this compares Tree-Transformer forwards")
+    with tempfile.TemporaryDirectory() as tmp:
+        setup = prepare_run(config, Path(tmp) / "run")
+        worker = RolloutWorker(setup.data_dir, config.train_split, config.envs,
+                               setup.env_config.replace(shuffle=True), config.model, config.model_config,
+                               setup.vocab, setup.feature_options, seed=config.seed)
+        worker.set_weights(setup.learner.weights(), setup.learner.version)
+        print(f"config {Path(args.config).name}: {config.model}, {setup.env_config.action_space} space, "
+              f"{config.batch_episodes} episodes per update, {args.threads} thread(s)")
+        print("| algorithm | rollout s/batch | valid rows | padded s/update | packed s/update | speed-up |")
+        print("|---|---|---|---|---|---|")
+        for algo in ("bc", "reinforce"):
+            t = time.perf_counter()
+            records = [e.record for e in worker.run(config.batch_episodes, MODE[algo])[: config.batch_episodes]]
+            roll = time.perf_counter() - t
+            steps = [r.steps for r in records]
+            share = sum(steps) / (len(steps) * max(steps))
+            setup.learner.set_lr(1e-5)  # small steps: the policy (and so the cost) stays what it was
+            times = {"padded": [], "packed": []}
+            for i in range(args.updates + 1):
+                for kind in ("padded", "packed"):
+                    t = time.perf_counter()
+                    if kind == "padded":
+                        with padded(setup.policy):
+                            setup.learner.update(records, algo)
+                    else:
+                        setup.learner.update(records, algo)
+                    if i:  # the first round warms up
+                        times[kind].append(time.perf_counter() - t)
+            a, b = statistics.median(times["padded"]), statistics.median(times["packed"])
+            print(f"| {algo} | {roll:.3f} | {share:.0%} | {a:.3f} | {b:.3f} | {a / b:.2f}x |")
+
+
+if __name__ == "__main__":
+    main()
