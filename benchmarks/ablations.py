@@ -1,7 +1,7 @@
 """The papers' ablations on the synthetic world, cached per (variant, seed), with tables built from the cache.
 
     python benchmarks/ablations.py [--results DIR] [--only NAME ...] [--seeds N] [--quick] [--tables-only]
-                                   [--list] [--eval-limit N]
+                                   [--list] [--eval-limit N] [--threads N]
 
 Tables (each variant is a base config plus ``--set`` overrides; within a table every variant has the same
 budget, i.e. the same phases and update counts, and the same hyper-parameters; none is trained with forced
@@ -174,11 +174,14 @@ def config_overrides(v: Variant, seed: int, quick: bool) -> tuple[str, list[str]
     return path, [*common, *v.overrides, f"seed={seed}", f"name={v.name}", "eval_splits=[val_seen, val_unseen]"]
 
 
+THREADS: list[str] = []  # ["torch_threads=N"] from --threads: how fast a run goes, not what it computes
+
+
 def resolved_config(v: Variant, seed: int, quick: bool):
     from learner.config import load_config
 
     path, sets = config_overrides(v, seed, quick)
-    config = load_config(ROOT / path, sets)
+    config = load_config(ROOT / path, sets + THREADS)
     if config.env_config.forced_errors:  # forced errors are an evaluation protocol, never a training one
         raise ValueError(f"variant {v.name}: trained with forced_errors={config.env_config.forced_errors}")
     return config
@@ -186,9 +189,10 @@ def resolved_config(v: Variant, seed: int, quick: bool):
 
 def config_key(config) -> str:
     """What the result depends on: the resolved config without its name (variants with the same config share
-    a result)."""
+    a result) and its torch thread count (the update counts are fixed, so threads change the speed only)."""
     d = config.to_dict()
     d.pop("name", None)
+    d.pop("torch_threads", None)
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -380,7 +384,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tables-only", action="store_true", help="run nothing: build the tables from the cache")
     p.add_argument("--eval-limit", type=int, default=0, help="evaluate on the first N instructions of a split")
     p.add_argument("--list", action="store_true", help="print the variants and their overrides, then exit")
+    p.add_argument("--threads", type=int, default=0, help="torch threads per training (default: the config's); "
+                                                         "1 for two invocations side by side on two cores")
     args = p.parse_args(argv)
+    if args.threads < 0:
+        print("ablations: --threads must be >= 0", file=sys.stderr)
+        return 2
+    THREADS[:] = [f"torch_threads={args.threads}"] if args.threads else []
     vs = variants(args.quick)
     by = {v.name: v for v in vs}
     if args.list:
