@@ -1,8 +1,8 @@
 # The README's main job: a Tree-Transformer on the synthetic world in the tree action space, trained by
 # behaviour cloning with the teacher, then REINFORCE (tree-nDTW reward) at a tenth of the BC learning rate until
-# the time budget (at the BC rate, RL and DAgger after BC lowered SR). Measured: val_unseen SR 0.335 against
-# 0.292 for BC over the whole budget, though the BC policy at update 1,200 alone scores 0.356 there: REINFORCE
-# helps the seen houses, not yet the unseen ones (docs/RESULTS.md). The world has 64 training houses (the default
+# the time budget (at the BC rate, RL and DAgger after BC lowered SR). Measured: val_unseen SR 0.354 (0.335 in the
+# previous run) against 0.292 for BC over the whole budget; the BC policy at update 1,200 alone scored 0.356 there:
+# REINFORCE has not clearly helped the unseen houses yet (docs/RESULTS.md). The world has 64 training houses (the default
 # world's 16 are too few for the policy to generalise). Object features share the instruction words' embeddings.
 name: quickstart
 data: synthetic
