@@ -317,9 +317,9 @@ class TreeTransformer(Policy):
 
     def evaluate(self, language: Language, inputs: StepInputs, valid: torch.Tensor) -> StepOutput:
         """Stateless given the tree: every valid step of every episode in one batched forward. Only the valid
-        (episode, step) rows are computed (a batch is padded to its longest episode; a third to half of its rows are valid
-        under sampling); padding rows get zero scores at the candidates of their inputs (masked entries
-        -inf, as everywhere), zero values and Q, and no gradient."""
+        (episode, step) rows are computed (a batch is padded to its longest episode; a third to half of its
+        rows are valid under sampling); padding rows get zero scores at the candidates of their inputs
+        (masked entries -inf, as everywhere), zero values and Q, and no gradient."""
         B, T = inputs.lead
         flat = inputs.flatten()
         rows = valid.reshape(-1).nonzero().squeeze(1)
