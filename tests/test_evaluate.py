@@ -229,3 +229,29 @@ def test_ablations_quick_caches_and_resumes(tmp_path):
     _png_ok(results / "fig1c_forced_errors.png")
     bad = subprocess.run(cmd[:5] + ["--only", "no_such_variant"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "no_such_variant" in bad.stderr
+
+
+def test_ablation_cache_key_ignores_the_thread_count_only():
+    """--threads changes how fast a variant trains, not what it computes: the cache key stays; any other
+    override (here the seed) changes it."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("ablations_mod", ROOT / "benchmarks" / "ablations.py")
+    ab = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = ab  # its dataclasses look their module up
+    try:
+        spec.loader.exec_module(ab)
+    finally:
+        sys.modules.pop(spec.name, None)
+    v = next(x for x in ab.variants(quick=True) if x.name == "t2_all")
+    try:
+        ab.THREADS[:] = ["torch_threads=1"]
+        one = ab.resolved_config(v, 0, quick=True)
+        ab.THREADS[:] = ["torch_threads=2"]
+        two = ab.resolved_config(v, 0, quick=True)
+    finally:
+        ab.THREADS[:] = []
+    assert one.torch_threads == 1 and two.torch_threads == 2
+    assert ab.config_key(one) == ab.config_key(two)
+    assert ab.config_key(ab.resolved_config(v, 1, quick=True)) != ab.config_key(two)
+    assert ab.main(["--threads", "-1", "--tables-only"]) == 2
