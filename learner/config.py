@@ -30,6 +30,11 @@ class Phase:
     beta0: float = 1.0  # DAgger: probability of the teacher's action at the first update
     beta_min: float = 0.0
     lr: float = 0.0  # the policy's learning rate in this phase; 0: the config's lr
+    # reinforce / sac: weight of an imitation term added to the loss, the cross-entropy to the oracle's labels
+    # along the sampled paths: the "combination of Imitation Learning and Reinforcement Learning" that most R2R
+    # agents train with (shared/papers/r2r-external-memory-contrastive-dagger.txt section 3.3, citing EnvDrop,
+    # Tan et al. 2019, whose loss is L_RL + il_weight L_IL); 0: pure RL
+    il_weight: float = 0.0
 
     def __post_init__(self):
         if self.algo not in ALGOS:
@@ -38,6 +43,12 @@ class Phase:
             raise ValueError(f"phase updates={self.updates!r} is invalid: expected an int >= 0")
         if isinstance(self.lr, bool) or not isinstance(self.lr, (int, float)) or not 0 <= self.lr < 1:
             raise ValueError(f"phase lr={self.lr!r} is invalid: expected a number in [0, 1) (0: the config's lr)")
+        w = self.il_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not (w >= 0 and w < float("inf")):
+            raise ValueError(f"phase il_weight={self.il_weight!r} is invalid: expected a finite number >= 0")
+        if self.il_weight and self.algo not in ("reinforce", "sac"):
+            raise ValueError(f"phase il_weight={self.il_weight!r} is invalid for algo={self.algo!r}: the imitation "
+                             "term mixes into the RL algorithms (reinforce, sac); bc and dagger are imitation already")
 
 
 @dataclass

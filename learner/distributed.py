@@ -446,10 +446,10 @@ class _Driver:
                 if phase.algo in REPLAYED:
                     held = replay.extend(records)
                     sampled = replay.sample(config.batch_episodes)
-                    stats = learner.update(sampled.records, phase.algo, demo=sampled.is_demo)
+                    stats = learner.update(sampled.records, phase.algo, demo=sampled.is_demo, il_weight=phase.il_weight)
                     stats["replay/size"] = held["steps"]
                 else:
-                    stats = learner.update(records, phase.algo)
+                    stats = learner.update(records, phase.algo, il_weight=phase.il_weight)
                 rollouts.publish(learner.version, learner.weights())
                 step += 1
                 if step % 10 == 0:

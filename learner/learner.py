@@ -18,7 +18,7 @@ from vlndist.data.features import FeatureStore
 from vlndist.env.batch import BatchEnv
 from vlndist.env.config import EnvConfig
 from vlndist.models import InputBuilder, Policy
-from vlndist.replay import EpisodeRecord, resimulate
+from vlndist.replay import NO_ORACLE, EpisodeRecord, resimulate
 
 ALGOS = ("bc", "dagger", "reinforce", "sac")
 
@@ -106,9 +106,12 @@ class Learner:
             out[i, : len(v)] = v
         return torch.from_numpy(out).to(self.device)
 
-    def update(self, episodes: list[EpisodeRecord], algo: str, demo: np.ndarray | None = None) -> dict:
+    def update(self, episodes: list[EpisodeRecord], algo: str, demo: np.ndarray | None = None,
+               il_weight: float = 0.0) -> dict:
         """One optimiser step on these episodes with the named algorithm; returns the named losses.
-        ``demo`` (bool per episode): expert demonstrations, for SAC-discrete's demonstration term."""
+        ``demo`` (bool per episode): expert demonstrations, for SAC-discrete's demonstration term.
+        ``il_weight`` (reinforce / sac): adds ``il_weight x`` the cross-entropy to the stored oracle labels
+        along the episodes' own paths (steps without a label left out), the IL + RL mixture (Phase)."""
         if algo not in ALGOS:
             raise ValueError(f"unknown algorithm {algo!r}; expected one of {', '.join(ALGOS)}")
         self.policy.train()
@@ -137,6 +140,15 @@ class Learner:
                                           behaviour_logp=behaviour)
         loss = losses["loss"]
         stats = {f"train/{algo}_{k}": float(v.detach() if torch.is_tensor(v) else v) for k, v in losses.items()}
+        if il_weight:
+            if algo not in ("reinforce", "sac"):
+                raise ValueError(f"il_weight={il_weight!r} mixes imitation into reinforce or sac, not {algo!r}")
+            labels = self._pad(episodes, "oracle_actions", T, np.int64)
+            labelled = valid & (labels != NO_ORACLE)
+            il = algos.bc_loss(out.logits, mask, labels.masked_fill(~labelled, 0), labelled, algos.BCConfig())
+            loss = loss + il_weight * il["loss"]
+            stats["train/il_loss"] = float(il["loss"].detach())
+            stats["train/il_accuracy"] = float(il["accuracy"])
         if hasattr(self.policy, "elbo_terms") and getattr(self.policy.config, "elbo_weight", 0):
             # the AVAST ELBO (Eq. 16) as an auxiliary loss on the taken actions
             actions = self._pad(episodes, "actions", T, np.int64)

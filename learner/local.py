@@ -372,10 +372,10 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
                         replay.add(dataclasses.replace(demo.record, is_demo=True))
                 replay.extend([e.record for e in episodes])
                 batch = replay.sample_episodes(config.batch_episodes)
-                stats = learner.update(batch.records, phase.algo, demo=batch.is_demo)
+                stats = learner.update(batch.records, phase.algo, demo=batch.is_demo, il_weight=phase.il_weight)
                 stats["replay/size"] = replay.size.steps
             else:
-                stats = learner.update([e.record for e in episodes], phase.algo)
+                stats = learner.update([e.record for e in episodes], phase.algo, il_weight=phase.il_weight)
             worker.set_weights(learner.weights(), learner.version)
             step += 1
             progress.update(step, phase.algo, **{k.split("/")[-1]: v for k, v in stats.items()

@@ -173,7 +173,7 @@ def test_learner_device_is_resolved_and_checked():
             resolve_device("cuda")
 
 
-def _learner_on(device, default_world, model_config):
+def _learner_on(device, default_world, model_config, mode="teacher"):
     import torch
 
     from actors.rollout import RolloutWorker
@@ -190,7 +190,7 @@ def _learner_on(device, default_world, model_config):
     torch.manual_seed(0)
     policy = build_policy("tree_transformer", model_config, len(vocab), 32)
     worker = RolloutWorker(data.root, "train", 4, env, "tree_transformer", model_config, vocab, {"dim": 32}, seed=0)
-    records = [e.record for e in worker.run(4, "teacher")]
+    records = [e.record for e in worker.run(4, mode)]
     learner = Learner(policy, data, "train", env, vocab, FeatureStore.open(data.root, "objects", dim=32), 4,
                       lr=1e-3, device=device)
     return learner, records
@@ -213,6 +213,38 @@ def test_learner_trains_on_its_device_and_publishes_cpu_weights(default_world):
         g = gpu.update(records, "bc")
         assert abs(g["train/bc_loss"] - stats["train/bc_loss"]) < 1e-3
         assert all(v.device.type == "cpu" for v in gpu.weights().values())
+
+
+def test_il_weight_adds_that_multiple_of_the_imitation_gradient(default_world):
+    """A reinforce phase with ``il_weight`` w takes the gradient of L_RL + w L_IL, with L_IL the behaviour
+    cloning loss to the oracle labels stored along the sampled paths: its gradient minus pure REINFORCE's
+    equals w times a BC update's on the same episodes, parameter by parameter. Other phases refuse it."""
+    import torch
+
+    mc = {"hidden": 16, "heads": 2, "language_layers": 1, "cross_layers": 1, "ffn": 32}
+    grads, stats = {}, {}
+    for name, algo, w in (("rl", "reinforce", 0.0), ("mix", "reinforce", 0.3), ("bc", "bc", 0.0)):
+        learner, records = _learner_on("cpu", default_world, mc, mode="sample")
+        learner.grad_clip = float("inf")
+        stats[name] = learner.update(records, algo, il_weight=w)
+        grads[name] = {k: p.grad.clone() for k, p in learner.policy.named_parameters() if p.grad is not None}
+    assert abs(stats["mix"]["train/il_loss"] - stats["bc"]["train/bc_loss"]) < 1e-6
+    assert "train/il_loss" not in stats["rl"]
+    assert grads["mix"].keys() == grads["rl"].keys()
+    moved = 0.0
+    for k, g in grads["mix"].items():
+        torch.testing.assert_close(g - grads["rl"][k], 0.3 * grads["bc"].get(k, torch.zeros_like(g)),
+                                   atol=1e-6, rtol=1e-4)
+        moved += float((g - grads["rl"][k]).abs().sum())
+    assert moved > 1e-3  # the imitation term does change the gradient
+    with pytest.raises(ValueError, match="mixes imitation into reinforce or sac, not 'bc'"):
+        learner.update(records, "bc", il_weight=0.3)
+    with pytest.raises(ValueError, match="phase il_weight=0.2 is invalid for algo='dagger'"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: dagger, updates: 3, il_weight: 0.2}]"])
+    with pytest.raises(ValueError, match="phase il_weight=-1 is invalid: expected a finite number >= 0"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: reinforce, updates: 3, il_weight: -1}]"])
+    config = load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: reinforce, updates: 3, il_weight: 0.2}]"])
+    assert config.phases[0].il_weight == 0.2
 
 
 def test_object_words_share_the_instruction_embedding(default_world):
