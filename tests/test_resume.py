@@ -1,5 +1,9 @@
 """--resume: a training killed with SIGKILL between checkpoints and resumed ends exactly as an uninterrupted
-one (same weights, counters, replay contents and MLflow run), through BC, DAgger and SAC-discrete phases."""
+one (same weights, counters, replay contents and MLflow run), through BC, DAgger and SAC-discrete phases.
+
+Bit for bit at one torch thread: with two, two *uninterrupted* runs already differ in float rounding now and
+then (measured: 2 of 8 repeats under load, up to 4e-3 in a weight after 12 updates), so the comparison would
+test the CPU kernels' threading, not the resume."""
 
 from __future__ import annotations
 
@@ -17,7 +21,8 @@ from safetensors.torch import load_file
 
 ROOT = Path(__file__).resolve().parents[1]
 SETTINGS = ["phases=[{algo: bc, updates: 3}, {algo: dagger, updates: 3}, {algo: sac, updates: 6}]",
-            "demo_episodes=8", "demo_ratio=0.25", "checkpoint_every=3", "eval_every=6", "time_budget_s=0"]
+            "demo_episodes=8", "demo_ratio=0.25", "checkpoint_every=3", "eval_every=6", "time_budget_s=0",
+            "torch_threads=1"]
 
 
 def _train(out: Path, *extra: str, wait: bool = True):
@@ -28,8 +33,8 @@ def _train(out: Path, *extra: str, wait: bool = True):
             cmd += ["--set", s]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     if wait:
-        text = proc.communicate(timeout=600)[0].decode()
-        assert proc.returncode == 0, text
+        proc.text = proc.communicate(timeout=600)[0].decode()
+        assert proc.returncode == 0, proc.text
     return proc
 
 
@@ -48,10 +53,13 @@ def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(tmp_path):
             pass
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    _train(cut, "--resume", str(cut))
+    resumed = _train(cut, "--resume", str(cut)).text
     a = load_file(str(whole / "checkpoints" / "step-12" / "weights.safetensors"))
     b = load_file(str(cut / "checkpoints" / "step-12" / "weights.safetensors"))
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    where = [line for line in resumed.splitlines() if line.startswith("resumed from")]
+    assert a.keys() == b.keys()
+    differ = {k: float((a[k] - b[k]).abs().max()) for k in a if not torch.equal(a[k], b[k])}
+    assert not differ, f"{where}: step-12 weights differ (max |difference| per tensor): {differ}"
     sa = json.loads((whole / "checkpoints" / "step-12" / "state.json").read_text())
     sb = json.loads((cut / "checkpoints" / "step-12" / "state.json").read_text())
     assert {k: sa[k] for k in ("step", "version", "updates", "episodes")} == \
