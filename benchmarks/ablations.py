@@ -189,11 +189,29 @@ def resolved_config(v: Variant, seed: int, quick: bool):
 
 def config_key(config) -> str:
     """What the result depends on: the resolved config without its name (variants with the same config share
-    a result) and its torch thread count (the update counts are fixed, so threads change the speed only)."""
-    d = config.to_dict()
-    d.pop("name", None)
-    d.pop("torch_threads", None)
+    a result) and its torch thread count (the update counts are fixed, so threads change the speed only).
+    A phase's options at their defaults are left out, so a phase option added later (defaulting to the old
+    behaviour) keeps the results cached before it: a cached result is matched by the key of the config it
+    stored (:func:`find_cached`)."""
+    return _key_of(config.to_dict())
+
+
+def _key_of(d: dict) -> str:
+    import dataclasses
+
+    from learner.config import Phase
+
+    d = {k: v for k, v in d.items() if k not in ("name", "torch_threads")}
+    defaults = {f.name: f.default for f in dataclasses.fields(Phase) if f.default is not dataclasses.MISSING}
+    d["phases"] = [{k: v for k, v in p.items() if k not in defaults or v != defaults[k]} for p in d.get("phases", [])]
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _record_key(rec: dict | None) -> str | None:
+    """The key of a cached record, from the config it stored (its stored key is what older code computed)."""
+    if not rec:
+        return None
+    return _key_of(rec["config"]) if isinstance(rec.get("config"), dict) else rec.get("key")
 
 
 def _write_json(path: Path, obj) -> None:
@@ -214,11 +232,11 @@ def find_cached(results: Path, key: str, seed: int, prefer: str) -> dict | None:
     """The cached result of config ``key`` and ``seed``: the variant's own file first, then any variant
     with the same config."""
     own = _read_json(results / prefer / f"seed-{seed}.json")
-    if own and own.get("key") == key:
+    if _record_key(own) == key:
         return own
     for p in sorted(results.glob(f"*/seed-{seed}.json")):
         rec = _read_json(p)
-        if rec and rec.get("key") == key:
+        if _record_key(rec) == key:
             return rec
     return None
 

@@ -231,7 +231,7 @@ def test_ablations_quick_caches_and_resumes(tmp_path):
     assert bad.returncode == 2 and "no_such_variant" in bad.stderr
 
 
-def test_ablation_cache_key_ignores_the_thread_count_only():
+def test_ablation_cache_key_ignores_the_thread_count_only(tmp_path):
     """--threads changes how fast a variant trains, not what it computes: the cache key stays; any other
     override (here the seed) changes it."""
     import importlib.util
@@ -254,4 +254,19 @@ def test_ablation_cache_key_ignores_the_thread_count_only():
     assert one.torch_threads == 1 and two.torch_threads == 2
     assert ab.config_key(one) == ab.config_key(two)
     assert ab.config_key(ab.resolved_config(v, 1, quick=True)) != ab.config_key(two)
+    # a phase option at its default (il_weight=0) keeps the key a result was cached under; any other value
+    # changes it
+    mixed = ab.resolved_config(v, 0, quick=True)
+    assert ab.config_key(mixed) == ab.config_key(two)
+    mixed.phases[-1].il_weight = 0.2
+    assert ab.config_key(mixed) != ab.config_key(two)
+    # a result cached before il_weight existed (its stored config has no such field, its stored key was
+    # computed over every field) is found by the key of its stored config
+    old = two.to_dict()
+    for p in old["phases"]:
+        del p["il_weight"]
+    (tmp_path / "t2_all").mkdir()
+    (tmp_path / "t2_all" / "seed-0.json").write_text(json.dumps({"key": "computed-by-older-code", "config": old}))
+    assert ab.find_cached(tmp_path, ab.config_key(two), 0, "t2_all")["config"] == old
+    assert ab.find_cached(tmp_path, ab.config_key(mixed), 0, "t2_all") is None
     assert ab.main(["--threads", "-1", "--tables-only"]) == 2
