@@ -93,8 +93,11 @@ QUICK_BASES = {
                                                     "phases=[{algo: bc, updates: 2}, {algo: dagger, updates: 2, "
                                                     "beta0: 0.5}]"]),
 }
-# RL fine-tuning budgets of AVAST Table 2 (full / quick): the same phases for all four rows
-A2_PHASES = {False: "[{algo: bc, updates: 1000}, {algo: %s, updates: 500}]",
+# RL fine-tuning budgets of AVAST Table 2 (full / quick): the same phases for all four rows. The RL phase
+# runs at a tenth of the BC rate, as in the tree tables: at the BC rate (1e-3) both REINFORCE and SAC lowered
+# the selection SR of every row, so selection kept the BC policy of update 600 and the four rows were the two
+# BC policies twice (docs/RESULTS.md)
+A2_PHASES = {False: "[{algo: bc, updates: 1000}, {algo: %s, updates: 500, lr: 0.0001}]",
              True: "[{algo: bc, updates: 2}, {algo: %s, updates: 1}]"}
 D7_BC_ONLY = {False: "phases=[{algo: bc, updates: 3600}]", True: "phases=[{algo: bc, updates: 4}]"}
 
