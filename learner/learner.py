@@ -114,6 +114,8 @@ class Learner:
         along the episodes' own paths (steps without a label left out), the IL + RL mixture (Phase)."""
         if algo not in ALGOS:
             raise ValueError(f"unknown algorithm {algo!r}; expected one of {', '.join(ALGOS)}")
+        if il_weight and algo not in ("reinforce", "sac"):  # checked before any work is done
+            raise ValueError(f"il_weight={il_weight!r} mixes imitation into reinforce or sac, not {algo!r}")
         self.policy.train()
         out, x, valid = self._forward(episodes)
         T = valid.shape[1]
@@ -141,8 +143,6 @@ class Learner:
         loss = losses["loss"]
         stats = {f"train/{algo}_{k}": float(v.detach() if torch.is_tensor(v) else v) for k, v in losses.items()}
         if il_weight:
-            if algo not in ("reinforce", "sac"):
-                raise ValueError(f"il_weight={il_weight!r} mixes imitation into reinforce or sac, not {algo!r}")
             labels = self._pad(episodes, "oracle_actions", T, np.int64)
             labelled = valid & (labels != NO_ORACLE)
             il = algos.bc_loss(out.logits, mask, labels.masked_fill(~labelled, 0), labelled, algos.BCConfig())
