@@ -72,11 +72,15 @@ def test_short_ray_run_logs_to_mlflow(local_ray, tmp_path):
 
 def _kill_when_busy(name: str, done: threading.Event, report: dict) -> None:
     """Kill the named rollout worker once it has delivered a fragment (so mid-run), as ray.kill does."""
-    deadline = time.time() + 60
+    deadline = time.time() + 240
     while time.time() < deadline and not done.is_set():
         try:
             actor = ray.get_actor(name)
-            if ray.get(actor.info.remote(), timeout=30)["calls"] >= 1:
+            calls = ray.get(actor.info.remote(), timeout=30)["calls"]
+            report["calls_seen"] = calls
+            if calls < 1:
+                time.sleep(0.1)
+            else:
                 report["pid"] = ray.get(actor.info.remote(), timeout=30)["pid"]
                 ray.kill(actor, no_restart=False)
                 report["killed_at"] = time.time()
@@ -109,14 +113,21 @@ def test_killed_rollout_worker_is_restarted_and_counted(local_ray, tmp_path):
 
 def test_run_stops_past_max_worker_failures(local_ray, tmp_path):
     out = tmp_path / "fails"
+    # far more updates than the test waits for: the kill after worker 1's first fragment must land inside the
+    # training loop (a kill while the final evaluation runs has no in-flight call to fail, and passes unseen);
+    # the failure then stops the run within one collect call
     config = load_config(ROOT / "configs" / "smoke.yaml", SMALL + [
-        "max_worker_failures=0", "phases=[{algo: bc, updates: 8}, {algo: reinforce, updates: 12}]"])
+        "max_worker_failures=0", "phases=[{algo: bc, updates: 8}, {algo: reinforce, updates: 2000}]",
+        "time_budget_s=600"])
     done, report = threading.Event(), {}
     killer = threading.Thread(target=_kill_when_busy, args=(rollout_actor_name(out, 1), done, report), daemon=True)
     killer.start()
+    t = time.time()
     try:
         with pytest.raises(WorkerFailures, match="max_worker_failures=0"):
             train_distributed(config, out, quiet=True)
+    except pytest.fail.Exception as e:
+        raise AssertionError(f"{e}; the killer's report: {report}, after {time.time() - t:.0f} s") from None
     finally:
         done.set()
         killer.join(10)
