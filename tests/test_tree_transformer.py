@@ -347,3 +347,25 @@ def test_feature_dropout_is_dropout_in_distribution(density):
     both = (k[1:] & k[:-1]).float().mean().item()
     assert abs(both - (1 - p) ** 2) < 0.02
     assert feature_dropout(f, p, False) is f and feature_dropout(f, 0.0, True) is f
+
+
+@pytest.mark.parametrize("keys", [5, 23, 33, 49])
+def test_attention_equals_the_fused_kernel_for_short_and_long_contexts(keys):
+    """attend() uses plain matmuls up to SHORT_CONTEXT keys and the fused kernel beyond: both are
+    softmax(q k^T / sqrt(d) + mask) v with the additive form of the may-attend mask."""
+    import torch.nn.functional as F
+
+    from vlndist.models.tree_transformer import SHORT_CONTEXT, additive_mask, attend
+
+    g = torch.Generator().manual_seed(keys)
+    q, k, v = (torch.randn(3, 4, n, 8, generator=g) for n in (7, keys, keys))
+    allowed = torch.rand(3, 7, keys, generator=g) < 0.6
+    allowed[..., 0] = True  # every query may attend somewhere
+    allowed[0, :, -1] = False  # and no query of row 0 to the last key
+    want = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed[:, None])
+    got = attend(q, k, v, additive_mask(allowed), 0.0)
+    assert torch.allclose(got, want, atol=1e-6)
+    assert (keys <= SHORT_CONTEXT) == (keys in (5, 23))  # both paths are exercised
+    v2 = v.clone()
+    v2[0, :, -1] += 100.0  # a key no query may attend to has no influence
+    assert torch.allclose(attend(q, k, v2, additive_mask(allowed), 0.0), got, atol=1e-6)

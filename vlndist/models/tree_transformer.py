@@ -128,6 +128,26 @@ def tree_attention_mask(parent: torch.Tensor, node_mask: torch.Tensor, cand_node
     return m | torch.eye(N + C, dtype=torch.bool, device=parent.device)
 
 
+# contexts of at most this many keys are attended by matmul, softmax, matmul: the fused CPU kernel of
+# scaled_dot_product_attention pays a fixed cost per (row, head) that dominates such short contexts (23 tree
+# tokens: 2x slower than the plain matmuls at B = 64; docs/BENCHMARKS.md); longer ones use the fused kernel
+SHORT_CONTEXT = 32
+
+
+def additive_mask(allowed: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """A may-attend mask (B, Lq, Lk) (bool) as the additive mask (B, 1, Lq, Lk) every head shares: 0 where a
+    query may attend to a key, -inf where it may not. Built once per step and shared by the layers."""
+    return torch.zeros(allowed.shape, dtype=dtype, device=allowed.device).masked_fill_(~allowed, float("-inf"))[:, None]
+
+
+def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor, dropout: float) -> torch.Tensor:
+    """softmax(q k^T / sqrt(d) + mask) v over (B, heads, L, d) with an additive ``mask`` (B, 1, Lq, Lk)."""
+    if k.shape[-2] > SHORT_CONTEXT:
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout)
+    w = torch.softmax(torch.matmul(q, k.transpose(-1, -2)).mul_(q.shape[-1] ** -0.5).add_(mask), dim=-1)
+    return torch.matmul(F.dropout(w, dropout) if dropout else w, v)
+
+
 class _Attention(nn.Module):
     def __init__(self, h: int, heads: int, dropout: float):
         super().__init__()
@@ -135,9 +155,10 @@ class _Attention(nn.Module):
         self.q, self.kv, self.out = nn.Linear(h, h), nn.Linear(h, 2 * h), nn.Linear(h, h)
 
     def forward(self, x, ctx, allowed, kv_rest=None):
-        """``kv_rest`` (B, L, 2H): the keys and values of context tokens 1.. computed before (column 0 is
-        ignored): ``ctx`` is then the context's token 0 alone, projected here; with ``ctx=None`` all of
-        ``kv_rest`` is used (every context token was computed before)."""
+        """``allowed``: (B, Lq, Lk) bool, or the :func:`additive_mask` of one. ``kv_rest`` (B, L, 2H): the
+        keys and values of context tokens 1.. computed before (column 0 is the slot of token 0): ``ctx`` is
+        then the context's token 0 alone, projected here; with ``ctx=None`` all of ``kv_rest`` is used
+        (every context token was computed before, token 0 included)."""
         B, Lq, H = x.shape
         h = self.heads
         if ctx is x and kv_rest is None:  # self-attention: one (H, 3H) projection instead of two
@@ -147,11 +168,20 @@ class _Attention(nn.Module):
             q = self.q(x)
             if ctx is None:
                 kv = kv_rest
+            elif kv_rest is None:
+                kv = self.kv(ctx)
+            elif torch.is_grad_enabled() or not kv_rest.is_contiguous():
+                kv = torch.cat([self.kv(ctx), kv_rest[:, 1:]], dim=1)
             else:
-                kv = self.kv(ctx) if kv_rest is None else torch.cat([self.kv(ctx), kv_rest[:, 1:]], dim=1)
+                # acting: token 0's keys and values go into the cache's slot 0, which is never read as cached,
+                # instead of copying the whole (B, L, 2H) cache every step (a copy per layer per step)
+                kv = kv_rest
+                kv[:, :1] = self.kv(ctx)
+        if allowed.dtype == torch.bool:
+            allowed = additive_mask(allowed, q.dtype)
         q = q.view(B, Lq, h, H // h).transpose(1, 2)
         k, v = kv.view(B, kv.shape[1], 2, h, H // h).permute(2, 0, 3, 1, 4)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed[:, None], dropout_p=self.dropout if self.training else 0.0)
+        y = attend(q, k, v, allowed, self.dropout if self.training else 0.0)
         return self.out(y.transpose(1, 2).reshape(B, Lq, H))
 
 
@@ -213,7 +243,8 @@ class TreeTransformer(Policy):
         tokens = tokens[:, :L]  # trim the padding the whole batch shares
         mask = torch.arange(L, device=tokens.device)[None, :] < lengths[:, None]
         x = self.word(tokens) + self.word_pos(torch.arange(L, device=tokens.device))[None]
-        allowed = mask[:, None, :].expand(-1, L, L) | torch.eye(L, dtype=torch.bool, device=tokens.device)
+        allowed = additive_mask(mask[:, None, :].expand(-1, L, L) | torch.eye(L, dtype=torch.bool, device=tokens.device),
+                                x.dtype)
         for layer in self.lang_layers:
             x = layer(x, allowed)
         extra = {}
@@ -287,23 +318,27 @@ class TreeTransformer(Policy):
         vis, vis_allowed, vis_exist, first = self._visual_tokens(inputs)
         txt, txt_mask = language.tokens, language.mask
         Lt, M = txt.shape[1], vis.shape[1]
-        to_txt = txt_mask[:, None, :].expand(-1, M, Lt)
+        # every layer shares the step's masks, made additive once
+        vis_allowed = additive_mask(vis_allowed, vis.dtype)
+        to_txt = additive_mask(txt_mask[:, None, :].expand(-1, M, Lt), vis.dtype)
         if self.config.language_update == "all":
             eye_t = torch.eye(Lt, dtype=torch.bool, device=txt.device)
-            txt_self = (txt_mask[:, None, :] | eye_t).expand(-1, Lt, Lt)
-            to_vis = vis_exist[:, None, :].expand(-1, Lt, M)
+            txt_self = additive_mask((txt_mask[:, None, :] | eye_t).expand(-1, Lt, Lt), vis.dtype)
+            to_vis = additive_mask(vis_exist[:, None, :].expand(-1, Lt, M), vis.dtype)
             for vl, tl in zip(self.vis_layers, self.txt_layers):
                 vis, txt = vl(vis, vis_allowed, txt, to_txt), tl(txt, txt_self, vis, to_vis)
             cls = txt[:, 0]
         else:
             # only CLS changes: the other tokens' keys and values come from the per-episode cache
             cls_tok = txt[:, :1]
-            cls_self = torch.cat([torch.ones_like(txt_mask[:, :1]), txt_mask[:, 1:]], dim=1)[:, None, :]
+            cls_self = additive_mask(torch.cat([torch.ones_like(txt_mask[:, :1]), txt_mask[:, 1:]], dim=1)[:, None, :],
+                                     vis.dtype)
+            to_vis = additive_mask(vis_exist[:, None, :], vis.dtype)
             for i, (vl, tl) in enumerate(zip(self.vis_layers, self.txt_layers)):
                 # the first layer's CLS is the cached one too: all of its keys and values are in the cache
                 vis, cls_tok = (vl(vis, vis_allowed, None if i == 0 else cls_tok, to_txt,
                                    ctx_kv=language.extra[f"vis_kv{i}"]),
-                                tl(cls_tok, cls_self, vis, vis_exist[:, None, :], self_kv=language.extra[f"cls_kv{i}"]))
+                                tl(cls_tok, cls_self, vis, to_vis, self_kv=language.extra[f"cls_kv{i}"]))
             cls = cls_tok[:, 0]
         cand = vis[:, first:]
         fused = cls[:, None, :] * cand
