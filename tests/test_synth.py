@@ -173,6 +173,48 @@ def test_instructions_name_the_stop_landmark(small):
                 assert any(w in text.lower() for w in words), (name, text)
 
 
+def _mentions(m: tuple, e: tuple) -> bool:
+    if m[0] != e[0]:
+        return False
+    if m[0] == "turn":
+        return m[1] == e[1] and m[2] in (None, e[2])
+    if m[0] == "stop":
+        return m[1] == e[1] and m[2] in (None, e[2])
+    return tuple(m) == tuple(e)
+
+
+def test_a_rebuilt_house_says_the_same_instructions_and_reports_what_they_mention(small):
+    """build_one_house rebuilds a house exactly as the generator made it (benchmarks/synth_ceiling.py relies
+    on it), and the mentions of each instruction are its events, in order, ending with the stop."""
+    from vlndist.data.synth.generate import _episode, build_one_house, passed_landmarks
+    from vlndist.data.synth.language import route_events
+    from vlndist.data.synth.routes import sample_routes
+
+    index = SMALL.train_houses  # the first val_unseen house
+    b = build_one_house(SMALL, 7, index)
+    written = [ep for ep in _load(small, "annotations/R2R_val_unseen.json") if ep["scan"] == b.house.scan]
+    routes = sample_routes(b.r_routes, b.house, b.candidates, SMALL.unseen_paths_per_house)
+    assert len(written) == len(routes) > 0
+    kinds = set()
+    for ep, route in zip(written, routes):
+        mentions: list = []
+        again, _ = _episode(b.r_language, b.house, route, b.shown, SMALL, 0, b.ids, mentions)
+        assert again["instructions"] == ep["instructions"] and again["path"] == ep["path"]
+        events = route_events(b.house, route.path, ep["heading"], passed_landmarks(b.house, route, b.shown),
+                              route.stop_object)
+        assert len(mentions) == SMALL.instructions_per_path
+        for said in mentions:
+            assert said[-1][0] == "stop" and said[-1][1] == route.stop_object
+            k = 0  # every mention is one of the events, in the events' order
+            for m in said:
+                kinds.add(m[0])
+                while k < len(events) and not _mentions(m, events[k]):
+                    k += 1
+                assert k < len(events), (m, said, events)
+                k += 1
+    assert {"stop", "turn"} <= kinds
+
+
 def test_object_files(small):
     world = _load(small, "world.json")
     for f in sorted((small / "objects").glob("*.json")):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import math
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -75,22 +75,35 @@ def _house_objects(house: House, cfg: SynthConfig) -> tuple[list[dict], list[lis
     return files, shown
 
 
-def _episode(rng, house: House, route, shown, cfg: SynthConfig, path_id: int, ids: list[str]):
-    heading = round(float(rng.uniform(0.0, 2 * math.pi)), 3)
+def passed_landmarks(house: House, route, shown) -> list[int | None]:
+    """The landmark next to each intermediate viewpoint of ``route`` (None at the start and the goal), as
+    the instructions name them: never one of the stop landmark's name."""
     stop_name = house.objects[route.stop_object].name
+    return [None] + [landmark_near(house, shown[v], v, 1.8, avoid=frozenset({stop_name}), unique=False)
+                     for v in route.path[1:-1]] + [None]
+
+
+def _episode(rng, house: House, route, shown, cfg: SynthConfig, path_id: int, ids: list[str],
+             mentions: list | None = None):
+    """One R2R episode of ``route``; with ``mentions`` (a list), what each instruction says is appended
+    (see :func:`realise`)."""
+    heading = round(float(rng.uniform(0.0, 2 * math.pi)), 3)
     path = route.path
-    passed = [None] + [landmark_near(house, shown[v], v, 1.8, avoid=frozenset({stop_name}), unique=False)
-                       for v in path[1:-1]] + [None]
-    events = route_events(house, path, heading, passed, route.stop_object)
+    events = route_events(house, path, heading, passed_landmarks(house, route, shown), route.stop_object)
     instructions: list[str] = []
     for _ in range(cfg.instructions_per_path * 10):
-        text = realise(rng, house, events)
+        said: list = []
+        text = realise(rng, house, events, said)
         if text not in instructions:
             instructions.append(text)
+            if mentions is not None:
+                mentions.append(said)
         if len(instructions) == cfg.instructions_per_path:
             break
     while len(instructions) < cfg.instructions_per_path:   # a route with almost nothing to say
         instructions.append(instructions[-1] + " ")
+        if mentions is not None:
+            mentions.append(mentions[-1])
     ep = {"distance": round(route.length, 2), "scan": house.scan, "path_id": path_id,
           "path": [ids[v] for v in path], "heading": heading, "instructions": instructions}
     meta = {"scan": house.scan, "start_room": house.vp_room[path[0]],
@@ -101,6 +114,41 @@ def _episode(rng, house: House, route, shown, cfg: SynthConfig, path_id: int, id
 
 def _room_meta(house: House) -> list[dict]:
     return [{"id": r.id, "type": r.type, "floor": r.floor, "rect": list(r.rect), "z": r.z} for r in house.rooms]
+
+
+@dataclass
+class HouseBuild:
+    """One house with everything the writer and the route sampler need, and the house's route and
+    language random streams in the state the generator uses them from."""
+
+    house: House
+    ids: list[str]
+    files: list[dict]
+    shown: list[list[int]]
+    yaws: np.ndarray
+    stop_landmarks: list[int | None]
+    candidates: list
+    r_routes: np.random.Generator
+    r_language: np.random.Generator
+
+
+def build_one_house(cfg: SynthConfig, seed: int, index: int, scan: str | None = None) -> HouseBuild:
+    """House ``index`` of the world ``(cfg, seed)``: its layout, objects, object files, camera yaws, stop
+    landmarks and candidate routes, exactly as :func:`generate_world` makes them (each house draws from
+    its own streams)."""
+    ss = np.random.SeedSequence([seed, index])
+    r_layout, r_objects, r_routes, r_language = (np.random.default_rng(s) for s in ss.spawn(4))
+    scan = scan_id(seed, index) if scan is None else scan
+    floors = 2 if r_layout.random() < cfg.two_floor_fraction else 1
+    house = build_house(r_layout, scan, floors, cfg.viewpoint_spacing, cfg.viewpoint_jitter,
+                        cfg.camera_height, cfg.floor_height)
+    place_objects(r_objects, house)
+    ids = [image_id(scan, i) for i in range(len(house.positions))]
+    files, shown = _house_objects(house, cfg)
+    yaws = r_objects.uniform(0.0, 2 * math.pi, len(ids))
+    stop_lm = [landmark_near(house, shown[v], v, cfg.landmark_reach_m) for v in range(len(ids))]
+    return HouseBuild(house, ids, files, shown, yaws, stop_lm, candidate_routes(house, stop_lm, cfg), r_routes,
+                      r_language)
 
 
 def generate_world(out_dir, config: SynthConfig | None = None, seed: int = 0, overwrite: bool = False) -> dict:
@@ -132,8 +180,6 @@ def generate_world(out_dir, config: SynthConfig | None = None, seed: int = 0, ov
     used_scans: set[str] = set()
     pending: list[tuple[str, tuple]] = []   # (split, (rng, house, route, shown, ids)) in path-id order
     for index, house_split in enumerate(split_of):
-        ss = np.random.SeedSequence([seed, index])
-        r_layout, r_objects, r_routes, r_language = (np.random.default_rng(s) for s in ss.spawn(4))
         scan = scan_id(seed, index)
         k = 0
         while scan in used_scans:                 # 62^11 ids: never in practice, but stay correct
@@ -141,19 +187,13 @@ def generate_world(out_dir, config: SynthConfig | None = None, seed: int = 0, ov
             scan = scan_id(seed, index + 1000003 * k)
         used_scans.add(scan)
         scans.append(scan)
-        floors = 2 if r_layout.random() < cfg.two_floor_fraction else 1
-        house = build_house(r_layout, scan, floors, cfg.viewpoint_spacing, cfg.viewpoint_jitter,
-                            cfg.camera_height, cfg.floor_height)
-        place_objects(r_objects, house)
-        ids = [image_id(scan, i) for i in range(len(house.positions))]
-        files, shown = _house_objects(house, cfg)
-        yaws = r_objects.uniform(0.0, 2 * math.pi, len(ids))
-        writer.write_connectivity(out, house, ids, yaws, _viewpoint_visibility(house, cfg.door_reach_m))
-        for v, d in enumerate(files):
+        b = build_one_house(cfg, seed, index, scan)
+        house, ids, shown, cands = b.house, b.ids, b.shown, b.candidates
+        r_routes, r_language = b.r_routes, b.r_language
+        writer.write_connectivity(out, house, ids, b.yaws, _viewpoint_visibility(house, cfg.door_reach_m))
+        for v, d in enumerate(b.files):
             writer.write_objects(out, scan, ids[v], d)
 
-        stop_lm = [landmark_near(house, shown[v], v, cfg.landmark_reach_m) for v in range(len(ids))]
-        cands = candidate_routes(house, stop_lm, cfg)
         if house_split == "train":
             n_train = cfg.train_paths_per_house
             routes = sample_routes(r_routes, house, cands, n_train + cfg.val_seen_paths_per_house)

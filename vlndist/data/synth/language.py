@@ -135,10 +135,17 @@ def route_events(house: House, path: list[int], heading: float, passed: list[int
     return ev
 
 
-def realise(rng, house: House, events: list[tuple]) -> str:
-    """One instruction from ``events`` with fresh random choices (10-40 words)."""
+def realise(rng, house: House, events: list[tuple], mentions: list | None = None) -> str:
+    """One instruction from ``events`` with fresh random choices (10-40 words). With ``mentions`` (a list),
+    it is filled with what the instruction says, in order, one tuple per clause: ("start", turn),
+    ("turn", turn, landmark or None), ("pass", landmark), ("leave", room type), ("enter", room type),
+    ("stairs", up|down), ("stop", landmark or None, room type or None) (landmarks as object indices; the
+    room of a stop only where the words name it). The random draws are the same with or without it."""
     for _ in range(40):
-        text = _realise_once(rng, house, events)
+        said: list = []
+        text = _realise_once(rng, house, events, said)
+        if mentions is not None:
+            mentions[:] = said
         n = len(text.split())
         if 10 <= n <= 40:
             return text
@@ -166,7 +173,7 @@ class _Clauses(list):
         self.append(text)
 
 
-def _realise_once(rng, house: House, events: list[tuple]) -> str:
+def _realise_once(rng, house: House, events: list[tuple], said: list) -> str:
     clauses = _Clauses()
     p_turn = float(rng.uniform(0.4, 0.8))     # how talkative this instructor is about turns
     p_pass = float(rng.uniform(0.25, 0.7))
@@ -176,35 +183,44 @@ def _realise_once(rng, house: House, events: list[tuple]) -> str:
         if kind == "start":
             if rng.random() < 0.85 and not (e[1] == "straight" and rng.random() < 0.4):
                 clauses.add(_pick(rng, _TURN[e[1]]))
+                said.append(e)
         elif kind == "turn":
             _, t, lm = e
             if t == "straight":
                 if rng.random() < 0.12:
                     clauses.add(_pick(rng, _TURN["straight"]))
+                    said.append(("turn", t, None))
             elif rng.random() < p_turn:
                 if lm is not None and rng.random() < 0.4:
                     used_landmarks.add(lm)
                     o = object_word(rng, house.objects[lm].name)
                     clauses.add(_pick(rng, _TURN_AT).format(t=_pick(rng, _TURN[t]), o=o))
+                    said.append(("turn", t, lm))
                 else:
                     clauses.add(_pick(rng, _TURN[t]))
+                    said.append(("turn", t, None))
         elif kind == "pass":
             if e[1] not in used_landmarks and rng.random() < p_pass:
                 used_landmarks.add(e[1])
                 clauses.add(_pick(rng, _PASS).format(o=object_word(rng, house.objects[e[1]].name)))
+                said.append(e)
         elif kind == "leave":
             nxt = events[k + 1][0] if k + 1 < len(events) else ""
             if rng.random() < (0.55 if nxt in ("enter", "stairs") else 0.85):
                 clauses.add(_pick(rng, _LEAVE).format(r=room_word(rng, e[1])))
+                said.append(e)
         elif kind == "enter":
             templates = _HALL if e[1] == "hallway" else _ENTER
             last = k + 2 >= len(events)
             if e[1] != "hallway" and not last and rng.random() < 0.15:
                 clauses.lead = _pick(rng, _ONCE_IN).format(r=room_word(rng, e[1]))
+                said.append(e)
             elif rng.random() < 0.85:
                 clauses.add(_pick(rng, templates).format(r=room_word(rng, e[1])))
+                said.append(e)
         elif kind == "stairs":
             clauses.add(_pick(rng, _STAIRS[e[1]]))
+            said.append(e)
             if rng.random() < 0.3:
                 clauses.lead = _pick(rng, _AFTER_STAIRS[e[1]])
         elif kind == "stop":
@@ -212,12 +228,15 @@ def _realise_once(rng, house: House, events: list[tuple]) -> str:
             r = room_word(rng, rtype)
             if lm is None:
                 clauses.add(_pick(rng, _STOP_BARE).format(r=r))
+                said.append(("stop", None, rtype))
             else:
                 o = object_word(rng, house.objects[lm].name)
                 if rng.random() < (0.3 if entered else 0.15):
                     clauses.add(_pick(rng, _STOP_ROOM).format(r=r, o=o))
+                    said.append(("stop", lm, rtype))
                 else:
                     clauses.add(_pick(rng, _STOP).format(o=o))
+                    said.append(("stop", lm, None))
     if clauses.lead:
         clauses.append(clauses.lead)
     return _assemble(rng, clauses)
