@@ -369,3 +369,15 @@ def test_attention_equals_the_fused_kernel_for_short_and_long_contexts(keys):
     v2 = v.clone()
     v2[0, :, -1] += 100.0  # a key no query may attend to has no influence
     assert torch.allclose(attend(q, k, v2, additive_mask(allowed), 0.0), got, atol=1e-6)
+
+
+def test_acting_under_no_grad_with_a_cache_made_in_inference_mode():
+    """The per-episode cache's slot 0 is written in place while acting; a cache made under inference_mode
+    (as rollout workers make it) and read under no_grad falls back to the copy, with the same logits."""
+    m, x = model(), make_inputs()
+    with torch.inference_mode():
+        lang = language(m)
+        want = m.act(lang, None, x).logits
+    with torch.no_grad():
+        got = m.act(lang, None, x).logits
+    assert torch.equal(got, want)

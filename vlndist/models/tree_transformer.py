@@ -170,7 +170,8 @@ class _Attention(nn.Module):
                 kv = kv_rest
             elif kv_rest is None:
                 kv = self.kv(ctx)
-            elif torch.is_grad_enabled() or not kv_rest.is_contiguous():
+            elif (torch.is_grad_enabled() or not kv_rest.is_contiguous()
+                  or (kv_rest.is_inference() and not torch.is_inference_mode_enabled())):
                 kv = torch.cat([self.kv(ctx), kv_rest[:, 1:]], dim=1)
             else:
                 # acting: token 0's keys and values go into the cache's slot 0, which is never read as cached,
