@@ -9,7 +9,9 @@ select_split: val_seen_rest
 eval_splits: [val_seen_rest, dev_unseen]
 env: {action_space: tree, tree_k: 5, reward: tree_ndtw, max_steps: 15}
 model: tree_transformer
-model_config: {hidden: 64, heads: 4, language_layers: 1, cross_layers: 2, ffn: 128, feature_dropout: 0.2,
+# two language layers (one until the eighth session): the instruction is encoded once per episode, so the
+# second layer costs little; dev_unseen SR 0.415 (0.414 with one), language-ablated 0.251 (0.275 with one)
+model_config: {hidden: 64, heads: 4, language_layers: 2, cross_layers: 2, ffn: 128, feature_dropout: 0.2,
                object_words: true}
 feature_dim: 256
 envs: 32
