@@ -79,7 +79,7 @@ def _kill_when_busy(name: str, done: threading.Event, report: dict) -> None:
             calls = ray.get(actor.info.remote(), timeout=30)["calls"]
             report["calls_seen"] = calls
             if calls < 1:
-                time.sleep(0.1)
+                done.wait(0.1)  # poll again shortly, or stop at once when the run has ended
             else:
                 report["pid"] = ray.get(actor.info.remote(), timeout=30)["pid"]
                 ray.kill(actor, no_restart=False)
@@ -87,7 +87,7 @@ def _kill_when_busy(name: str, done: threading.Event, report: dict) -> None:
                 report["run_still_going"] = not done.is_set()
                 return
         except (ValueError, ray.exceptions.RayError):
-            time.sleep(0.2)
+            done.wait(0.2)  # the actor does not exist yet (or is restarting)
 
 
 def test_killed_rollout_worker_is_restarted_and_counted(local_ray, tmp_path):
