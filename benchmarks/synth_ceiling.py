@@ -76,8 +76,6 @@ def _outcomes(house, events: list[tuple], k: int, p_turn: float, p_pass: float) 
             for said, p in passes:
                 out += [((("turn", t, None),) + said, p_turn * (1 - with_lm) * p), (said, (1 - p_turn) * p)]
         return out, 2 if has_pass else 1
-    if kind == "pass":  # a pass with no turn before it (not made by route_events, kept for safety)
-        return [((("pass", house.objects[e[1]].name),), p_pass), ((), 1 - p_pass)], 1
     if kind == "leave":
         nxt = events[k + 1][0] if k + 1 < len(events) else ""
         p = 0.55 if nxt in ("enter", "stairs") else 0.85
@@ -95,7 +93,7 @@ def _outcomes(house, events: list[tuple], k: int, p_turn: float, p_pass: float) 
         name = house.objects[lm].name
         p = 0.3 if entered else 0.15
         return [((("stop", name, rtype),), p), ((("stop", name, None),), 1 - p)], 1
-    raise ValueError(f"unknown event {e!r}")
+    raise ValueError(f"event {e!r}: not one route_events makes here (a pass always follows its turn)")
 
 
 def mention_likelihood(house, events: list[tuple], said: list[tuple], p_turn: float, p_pass: float) -> float:
