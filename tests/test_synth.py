@@ -74,6 +74,20 @@ def test_different_seed_gives_different_world(small, tmp_path):
     assert [e["instructions"] for e in a] != [e["instructions"] for e in b]
 
 
+def test_extra_training_houses_leave_the_held_out_houses_as_they_were(small, tmp_path):
+    more = tmp_path / "more"
+    generate_world(more, dataclasses.replace(SMALL, extra_train_houses=1), seed=7)
+    for split in ("val_unseen", "test"):
+        a, b = _load(small, f"annotations/R2R_{split}.json"), _load(more, f"annotations/R2R_{split}.json")
+        assert [(e["scan"], e["path"], e["instructions"]) for e in a] == [(e["scan"], e["path"], e["instructions"]) for e in b]
+    train_a = {e["scan"] for e in _load(small, "annotations/R2R_train.json")}
+    train_b = {e["scan"] for e in _load(more, "annotations/R2R_train.json")}
+    assert train_a < train_b and len(train_b - train_a) == 1
+    assert len(_scans(more)) == len(_scans(small)) + 1
+    with pytest.raises(ValueError, match="extra_train_houses"):
+        SynthConfig(extra_train_houses=-1)
+
+
 # ---------------------------------------------------------------------------------------------- formats
 
 def test_layout_of_the_directory(small):

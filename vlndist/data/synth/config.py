@@ -26,6 +26,8 @@ class SynthConfig:
     field                     default  meaning
     ========================  =======  ==========================================================
     train_houses              16       houses of the train and val_seen splits
+    extra_train_houses        0        more train / val_seen houses, built after the held-out ones
+                                       (so val_unseen and test are the houses of the world without them)
     val_unseen_houses         4        held-out houses of val_unseen
     test_houses               4        held-out houses of test
     train_paths_per_house     60       train paths per train house
@@ -49,6 +51,7 @@ class SynthConfig:
     """
 
     train_houses: int = 16
+    extra_train_houses: int = 0
     val_unseen_houses: int = 4
     test_houses: int = 4
     train_paths_per_house: int = 60
@@ -82,8 +85,9 @@ class SynthConfig:
                      "unseen_paths_per_house", "instructions_per_path"):
             if getattr(self, name) < 1:
                 bad(name, "must be at least 1")
-        if self.val_seen_paths_per_house < 0:
-            bad("val_seen_paths_per_house", "must be at least 0")
+        for name in ("val_seen_paths_per_house", "extra_train_houses"):
+            if getattr(self, name) < 0:
+                bad(name, "must be at least 0")
         if not 0.0 <= self.two_floor_fraction <= 1.0:
             bad("two_floor_fraction", "must lie in [0, 1]")
         if not 1.5 <= self.viewpoint_spacing <= 4.0:
@@ -110,7 +114,7 @@ class SynthConfig:
 
     @property
     def houses(self) -> int:
-        return self.train_houses + self.val_unseen_houses + self.test_houses
+        return self.train_houses + self.extra_train_houses + self.val_unseen_houses + self.test_houses
 
     @_class_or_instance_method
     def with_scans(self, n: int) -> "SynthConfig":

@@ -171,8 +171,9 @@ def generate_world(out_dir, config: SynthConfig | None = None, seed: int = 0, ov
     out = Path(out_dir)
     writer.prepare_dir(out, overwrite)
 
+    # extra training houses come after the held-out ones: adding them leaves val_unseen and test as they were
     split_of = (["train"] * cfg.train_houses + ["val_unseen"] * cfg.val_unseen_houses
-                + ["test"] * cfg.test_houses)
+                + ["test"] * cfg.test_houses + ["train"] * cfg.extra_train_houses)
     splits: dict[str, list[dict]] = {s: [] for s in ("train", "val_seen", "val_unseen", "test")}
     ep_meta: dict[str, dict] = {}
     scans_meta: dict[str, dict] = {}
