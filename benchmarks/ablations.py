@@ -401,6 +401,9 @@ def main(argv: list[str] | None = None) -> int:
                                                      "runs/ablations-quick with --quick)")
     p.add_argument("--only", nargs="+", metavar="NAME", help="run only these variants (see --list)")
     p.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per variant (default: %(default)s)")
+    p.add_argument("--first-seed", type=int, default=0, metavar="K",
+                   help="run seeds K..N-1 only (the tables still use every cached seed below --seeds), so "
+                        "separate invocations can share one results directory without running a seed twice")
     p.add_argument("--quick", action="store_true", help="CI-sized: tiny world, smoke-sized models, a few updates")
     p.add_argument("--tables-only", action="store_true", help="run nothing: build the tables from the cache")
     p.add_argument("--eval-limit", type=int, default=0, help="evaluate on the first N instructions of a split")
@@ -426,13 +429,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.seeds < 1:
         print("ablations: --seeds must be >= 1", file=sys.stderr)
         return 2
+    if not 0 <= args.first_seed < args.seeds:
+        print(f"ablations: --first-seed must be in [0, --seeds), got {args.first_seed}", file=sys.stderr)
+        return 2
     results = Path(args.results or (ROOT / "runs" / ("ablations-quick" if args.quick else "ablations"))).resolve()
     results.mkdir(parents=True, exist_ok=True)
     todo = [by[n] for n in args.only] if args.only else vs
     t_all = time.perf_counter()
     if not args.tables_only:
         for v in todo:
-            for seed in range(args.seeds):
+            for seed in range(args.first_seed, args.seeds):
                 config = resolved_config(v, seed, args.quick)
                 key = config_key(config)
                 rec = find_cached(results, key, seed, v.name)

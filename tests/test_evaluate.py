@@ -229,6 +229,8 @@ def test_ablations_quick_caches_and_resumes(tmp_path):
     _png_ok(results / "fig1c_forced_errors.png")
     bad = subprocess.run(cmd[:5] + ["--only", "no_such_variant"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "no_such_variant" in bad.stderr
+    bad = subprocess.run(cmd + ["--first-seed", "1"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--first-seed" in bad.stderr
 
 
 def test_ablation_cache_key_ignores_the_thread_count_only(tmp_path):
