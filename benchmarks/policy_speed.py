@@ -1,6 +1,7 @@
 """Decisions per second of each policy at its default size, beside the env's steps per second.
 
     python benchmarks/policy_speed.py [--threads 2] [--seconds 2]
+    python benchmarks/policy_speed.py --step-variants [--threads 2] [--seconds 2]
 
 For every model: parameter count; decisions/s of one acting step (language cached, inputs built beforehand,
 ``act(..., only_logits=True)`` as rollout workers, evaluation and the endpoint call it; beside it the same
@@ -9,6 +10,11 @@ the same B and action space (so the env's share of a rollout step shows); the mo
 (counted by torch.utils.flop_counter on one step, the CPU attention kernel included) times decisions/s, as a
 fraction of a plain fp32 matmul's FLOP/s measured in the same run. Observations come from the default
 synthetic world (generated into a temporary directory) with the ``objects`` features.
+
+``--step-variants`` times the default Tree-Transformer's acting step at B = 64 three ways, alternated over
+three rounds in one run so machine load hits them alike: eager fp32 (what the workers run), the same step
+under ``torch.compile(dynamic=True)``, and under ``torch.autocast("cpu", torch.bfloat16)``; with the fp32
+and bf16 1024^3 matmuls timed in every round, the compile time and each variant's largest logit difference.
 """
 
 from __future__ import annotations
@@ -71,10 +77,62 @@ def matmul_flops(seconds: float, n: int = 1024) -> float:
     return 2 * n ** 3 / timed(lambda: a @ b, seconds)
 
 
+def step_variants(data, vocab, features, seconds: float, rounds: int = 3) -> None:
+    """The ``--step-variants`` table (module docstring)."""
+    policy = build_policy("tree_transformer", {}, len(vocab), features.dim).eval()
+    B = 64
+    env = BatchEnv(data, "val_unseen", B, EnvConfig(action_space="tree"), vocab=vocab)
+    obs = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    build = InputBuilder(env.world, features)
+    steps = []
+    for _ in range(6):  # a few steps in, so trees have branches; compiled code meets several shapes
+        obs, *_ = env.step((rng.random(B) * obs["num_candidates"]).astype(np.int64))
+        steps.append(build(obs))
+    x = steps[2]
+    tokens = torch.from_numpy(obs["instruction"]).long()
+    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    a16, b16 = a.bfloat16(), b.bfloat16()
+    with torch.inference_mode():
+        lang = policy.encode_language(tokens, (tokens != 0).sum(1))
+        eager = lambda x=x: policy.act(lang, None, x, only_logits=True)  # noqa: E731
+        ref = eager().logits
+        with FlopCounterMode(display=False, custom_mapping=FLOP_FORMULAS) as fc:
+            eager()
+        flops = fc.get_total_flops()
+        t0 = time.perf_counter()
+        compiled_act = torch.compile(policy.act, dynamic=True)
+        for s in steps:
+            compiled_act(lang, None, s, only_logits=True)
+        compile_s = time.perf_counter() - t0
+
+        def bf16():
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                return policy.act(lang, None, x, only_logits=True)
+
+        variants = {"eager fp32": eager, "torch.compile": lambda: compiled_act(lang, None, x, only_logits=True),
+                    "bf16 autocast": bf16}
+        finite = torch.isfinite(ref)
+        diff = {k: float((f().logits.float() - ref).abs()[finite].max()) for k, f in variants.items()}
+        print(f"torch.compile(dynamic=True): {compile_s:.0f} s to compile for {len(steps)} step shapes\n")
+        print("| round | fp32 / bf16 matmul GFLOP/s | variant | decisions/s | of fp32 matmul FLOP/s | "
+              "of bf16 matmul | vs eager | max logit diff |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in range(rounds):
+            p32 = 2 * 1024 ** 3 / timed(lambda: a @ b, seconds / 2)
+            p16 = 2 * 1024 ** 3 / timed(lambda: a16 @ b16, seconds / 2)
+            t = {k: timed(f, seconds) for k, f in variants.items()}
+            for k in variants:
+                print(f"| {r} | {p32 / 1e9:.0f} / {p16 / 1e9:.0f} | {k} | {B / t[k]:,.0f} | {flops / t[k] / p32:.1%} | "
+                      f"{flops / t[k] / p16:.1%} | {t['eager fp32'] / t[k]:.2f}x | {diff[k]:.1e} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seconds", type=float, default=2.0)
+    ap.add_argument("--step-variants", action="store_true",
+                    help="time the Tree-Transformer step eager, compiled and under bf16 autocast, side by side")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
@@ -82,6 +140,8 @@ def main() -> None:
         data = DataDir(Path(tmp) / "w")
         vocab = Vocabulary.build(e.instruction for e in data.episodes("train"))
         features = FeatureStore.open(data.root, "objects")
+        if args.step_variants:
+            return step_variants(data, vocab, features, args.seconds)
         peak = matmul_flops(args.seconds)
         print(f"torch {torch.__version__}, {args.threads} threads; fp32 1024^3 matmul: {peak / 1e9:.1f} GFLOP/s\n")
         rows = []
