@@ -77,18 +77,25 @@ def matmul_flops(seconds: float, n: int = 1024) -> float:
     return 2 * n ** 3 / timed(lambda: a @ b, seconds)
 
 
+def random_steps(data, vocab, features, B: int, space: str, n: int):
+    """An env of B val_unseen episodes after ``n`` random steps (so trees have branches), with the model
+    inputs of each of those steps: ``(env, obs, build, inputs, rng)``."""
+    env = BatchEnv(data, "val_unseen", B, EnvConfig(action_space=space), vocab=vocab)
+    obs = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    build = InputBuilder(env.world, features)
+    inputs = []
+    for _ in range(n):
+        obs, *_ = env.step((rng.random(B) * obs["num_candidates"]).astype(np.int64))
+        inputs.append(build(obs))
+    return env, obs, build, inputs, rng
+
+
 def step_variants(data, vocab, features, seconds: float, rounds: int = 3) -> None:
     """The ``--step-variants`` table (module docstring)."""
     policy = build_policy("tree_transformer", {}, len(vocab), features.dim).eval()
     B = 64
-    env = BatchEnv(data, "val_unseen", B, EnvConfig(action_space="tree"), vocab=vocab)
-    obs = env.reset(seed=0)
-    rng = np.random.default_rng(0)
-    build = InputBuilder(env.world, features)
-    steps = []
-    for _ in range(6):  # a few steps in, so trees have branches; compiled code meets several shapes
-        obs, *_ = env.step((rng.random(B) * obs["num_candidates"]).astype(np.int64))
-        steps.append(build(obs))
+    _, obs, _, steps, _ = random_steps(data, vocab, features, B, "tree", 6)  # compiled code meets 6 shapes
     x = steps[2]
     tokens = torch.from_numpy(obs["instruction"]).long()
     a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
@@ -149,13 +156,8 @@ def main() -> None:
             policy = build_policy(name, cfg, len(vocab), features.dim).eval()
             params = sum(p.numel() for p in policy.parameters())
             for B in (1, 64):
-                env = BatchEnv(data, "val_unseen", B, EnvConfig(action_space=space), vocab=vocab)
-                obs = env.reset(seed=0)
-                rng = np.random.default_rng(0)
-                for _ in range(3):  # a few steps in, so trees have branches
-                    obs, *_ = env.step((rng.random(B) * obs["num_candidates"]).astype(np.int64))
-                build = InputBuilder(env.world, features)
-                x = build(obs)
+                env, obs, build, inputs, rng = random_steps(data, vocab, features, B, space, 3)
+                x = inputs[-1]
                 tokens = torch.from_numpy(obs["instruction"]).long()
                 with torch.inference_mode():
                     lang = policy.encode_language(tokens, (tokens != 0).sum(1))
