@@ -120,13 +120,33 @@ class RolloutWorker:
         return {"episode": int(self.env.ep[slot]), "vp": [], "a": [], "logp": [], "r": [], "oracle": []}
 
     # --- acting ---------------------------------------------------------------------------------------
-    def run(self, min_episodes: int, mode: str = "sample", beta: float = 0.0) -> list[Episode]:
+    def _noisy(self, obs: dict, teacher: np.ndarray, beta: float) -> np.ndarray:
+        """Noise injection into the teacher's demonstrations (DART, Laskey et al. 2017, "DART: Noise
+        Injection for Robust Imitation Learning"): where the teacher moves, with probability ``1 - beta``
+        the executed action is instead a uniform draw among the other moves out of the current node (not
+        STOP, not a jump to another node's frontier). The label stays the teacher's action at every state
+        visited, so the demonstrations show how to get back after a wrong turn: in the tree space, the
+        tree teacher's jump to the gold continuation left behind; in the panoramic space, the walk back."""
+        stop = obs["stop_index"]
+        move = (obs["action_mask"].astype(bool) & (obs["candidate_from_node"] == obs["pointer"][:, None])
+                & (np.arange(obs["action_mask"].shape[1])[None, :] != stop[:, None]))
+        move[np.arange(len(teacher)), teacher] = False
+        n = move.sum(axis=1)
+        u = self.rng.random((2, len(teacher)))
+        pick = np.minimum((u[1] * n).astype(np.int64), np.maximum(n - 1, 0))
+        other = np.argmax(np.cumsum(move, axis=1) > pick[:, None], axis=1)
+        return np.where((u[0] >= beta) & (n > 0) & (teacher != stop), other, teacher)
+
+    def run(self, min_episodes: int, mode: str = "sample", beta: float | None = None) -> list[Episode]:
         """Step the batch until at least ``min_episodes`` episodes have finished; returns them.
         ``sample``: actions drawn from the policy; ``greedy``: its argmax; ``teacher``: the teacher's
-        actions (for behaviour cloning); ``dagger``: the teacher's action with probability ``beta``, else
-        the policy's sample, labelled by the DAgger oracle."""
+        actions (for behaviour cloning), or with ``beta < 1`` the teacher's action with probability
+        ``beta``, else a random move (:meth:`_noisy`), every step labelled by the teacher; ``dagger``: the
+        teacher's action with probability ``beta``, else the policy's sample, labelled by the DAgger oracle."""
         if mode not in MODES:
             raise ValueError(f"unknown rollout mode {mode!r}; expected one of {', '.join(MODES)}")
+        if beta is None:  # the teacher's probability: 1 for demonstrations, 0 (pure student) for DAgger
+            beta = 1.0 if mode == "teacher" else 0.0
         if self.obs is None:
             self.reset()
         env, out = self.env, []
@@ -150,7 +170,7 @@ class RolloutWorker:
                 policy_a = torch.multinomial(logp.exp(), 1, generator=self.torch_rng).squeeze(-1).numpy()
             if mode == "teacher":
                 oracle = env.teacher_actions()
-                act = oracle
+                act = oracle if beta >= 1.0 else self._noisy(obs, oracle, beta)
             elif mode == "dagger":
                 oracle = env.dagger_actions()
                 act = np.where(self.rng.random(env.B) < beta, env.teacher_actions(), policy_a)

@@ -27,7 +27,10 @@ class Phase:
 
     algo: str
     updates: int
-    beta0: float = 1.0  # DAgger: probability of the teacher's action at the first update
+    # DAgger: probability of the teacher's action at the first update. BC: the probability of the teacher's
+    # action at every step (1: plain demonstrations; below 1: a random other move instead, still labelled by
+    # the teacher: noise injection, actors/rollout.py RolloutWorker._noisy)
+    beta0: float = 1.0
     beta_min: float = 0.0
     lr: float = 0.0  # the policy's learning rate in this phase; 0: the config's lr
     # reinforce / sac: weight of an imitation term added to the loss, the cross-entropy to the oracle's labels
@@ -43,12 +46,26 @@ class Phase:
             raise ValueError(f"phase updates={self.updates!r} is invalid: expected an int >= 0")
         if isinstance(self.lr, bool) or not isinstance(self.lr, (int, float)) or not 0 <= self.lr < 1:
             raise ValueError(f"phase lr={self.lr!r} is invalid: expected a number in [0, 1) (0: the config's lr)")
+        for name in ("beta0", "beta_min"):
+            b = getattr(self, name)
+            if isinstance(b, bool) or not isinstance(b, (int, float)) or not 0 <= b <= 1:
+                raise ValueError(f"phase {name}={b!r} is invalid: expected a number in [0, 1]")
         w = self.il_weight
         if isinstance(w, bool) or not isinstance(w, (int, float)) or not (w >= 0 and w < float("inf")):
             raise ValueError(f"phase il_weight={self.il_weight!r} is invalid: expected a finite number >= 0")
+        if self.algo == "bc" and self.beta_min != 0.0:
+            raise ValueError(f"phase beta_min={self.beta_min!r} is invalid for algo='bc': a bc phase keeps beta0 "
+                             "throughout (beta_min is DAgger's floor)")
         if self.il_weight and self.algo not in ("reinforce", "sac"):
             raise ValueError(f"phase il_weight={self.il_weight!r} is invalid for algo={self.algo!r}: the imitation "
                              "term mixes into the RL algorithms (reinforce, sac); bc and dagger are imitation already")
+
+
+    @property
+    def teacher_beta(self) -> float:
+        """The rollouts' probability of the teacher's action outside DAgger's schedule: a bc phase's beta0,
+        0 for the RL algorithms (their rollouts sample the policy)."""
+        return float(self.beta0) if self.algo == "bc" else 0.0
 
 
 @dataclass

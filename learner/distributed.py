@@ -435,7 +435,7 @@ class _Driver:
                     break
                 dagger = DAggerConfig(beta0=phase.beta0, beta_min=phase.beta_min, schedule="linear",
                                       decay_iterations=max(1, phase.updates))
-                beta = dagger.beta_at(u) if phase.algo == "dagger" else 0.0
+                beta = dagger.beta_at(u) if phase.algo == "dagger" else phase.teacher_beta
                 learner.set_lr(phase.lr or config.lr)
                 rollouts.start(MODE[phase.algo], beta, k)
                 if phase.algo in REPLAYED and replay is None:

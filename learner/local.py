@@ -357,7 +357,7 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
                                   decay_iterations=max(1, phase.updates))
             if config.time_budget_s and time.time() - t0 > config.time_budget_s:
                 break
-            beta = dagger.beta_at(u) if phase.algo == "dagger" else 0.0
+            beta = dagger.beta_at(u) if phase.algo == "dagger" else phase.teacher_beta
             learner.set_lr(phase.lr or config.lr)
             t_roll = time.time()
             episodes = worker.run(config.batch_episodes, MODE[phase.algo], beta=beta)[: config.batch_episodes]
