@@ -282,3 +282,35 @@ def test_object_words_share_the_instruction_embedding(default_world):
     # without the option the model has no buffer and ignores the call
     plain = _learner_on("cpu", default_world, {k: v for k, v in mc.items() if k != "object_words"})[0].policy
     assert not plain.set_feature_words(words) and not hasattr(plain, "feature_words")
+
+
+def test_noisy_demonstrations_take_other_moves_and_keep_the_teachers_labels(default_world):
+    """A bc phase with beta0 < 1 (DART noise injection): some executed moves are not the teacher's, every
+    step is still labelled by the teacher, whose labels then lead back (the episodes still reach the goal
+    far more often than chance), and beta0 = 1 is the plain teacher, draw for draw."""
+    import numpy as np
+
+    from actors.rollout import RolloutWorker
+    from vlndist.data import DataDir
+    from vlndist.data.tokenizer import Vocabulary
+    from vlndist.env.config import EnvConfig
+
+    data = DataDir(default_world[0])
+    vocab = Vocabulary.build(e.instruction for e in data.episodes("train"))
+    kw = dict(model="tree_transformer", model_config={"hidden": 16, "heads": 2, "ffn": 16}, vocab=vocab,
+              feature_options={"dim": 32}, seed=0)
+    for space in ("tree", "panoramic"):
+        plain = RolloutWorker(data.root, "train", 8, EnvConfig(action_space=space), **kw).run(48, "teacher")
+        again = RolloutWorker(data.root, "train", 8, EnvConfig(action_space=space), **kw).run(48, "teacher", 1.0)
+        assert [e.record.actions.tolist() for e in plain] == [e.record.actions.tolist() for e in again]
+        assert all((e.record.actions == e.record.oracle_actions).all() and e.metrics["sr"] == 1.0 for e in plain)
+        noisy = RolloutWorker(data.root, "train", 8, EnvConfig(action_space=space), **kw).run(48, "teacher", 0.6)
+        acts = np.concatenate([e.record.actions for e in noisy])
+        labels = np.concatenate([e.record.oracle_actions for e in noisy])
+        assert 0.15 < np.mean(acts != labels) < 0.5  # 40% of the teacher's moves, fewer once STOP is due
+        assert np.mean([e.metrics["sr"] for e in noisy]) > 0.6
+        assert np.mean([len(e.record.actions) for e in noisy]) > np.mean([len(e.record.actions) for e in plain])
+    with pytest.raises(ValueError, match="phase beta0=1.5 is invalid"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 3, beta0: 1.5}]"])
+    with pytest.raises(ValueError, match="beta_min=0.2 is invalid for algo='bc'"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 3, beta0: 0.8, beta_min: 0.2}]"])
