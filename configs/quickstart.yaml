@@ -20,7 +20,7 @@ envs: 32
 batch_episodes: 32
 lr: 0.001
 phases:
-  - {algo: bc, updates: 1200}
+  - {algo: bc, updates: 1200, beta0: 0.8}
   - {algo: reinforce, updates: 5000, lr: 0.0001}
 eval_every: 400
 eval_limit: 192
