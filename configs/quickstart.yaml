@@ -1,9 +1,10 @@
 # The README's main job: a Tree-Transformer on the synthetic world in the tree action space, trained by
-# behaviour cloning with the teacher, then REINFORCE (tree-nDTW reward) at a tenth of the BC learning rate until
-# the time budget (at the BC rate, RL and DAgger after BC lowered SR). Measured: val_unseen SR 0.354 (0.335 in the
-# previous run) against 0.292 for BC over the whole budget; the BC policy at update 1,200 alone scored 0.356 there:
-# REINFORCE has not clearly helped the unseen houses yet (docs/RESULTS.md). The world has 64 training houses (the default
-# world's 16 are too few for the policy to generalise). Object features share the instruction words' embeddings.
+# behaviour cloning on noise-injected demonstrations (beta0 0.8: a fifth of the teacher's moves replaced by a random
+# other move, every step labelled by the teacher, so the policy is shown how to get back; DART), then REINFORCE
+# (tree-nDTW reward) at a tenth of the BC learning rate until the time budget. Measured (ninth session, idle 2-core
+# machine): val_unseen SR 0.465 / val_seen 0.404, against 0.354 / 0.331 with plain demonstrations
+# (docs/RESULTS.md). The world has 64 training houses (the default world's 16 are too few for the policy to
+# generalise). Object features share the instruction words' embeddings.
 name: quickstart
 data: synthetic
 synthetic_seed: 0
