@@ -14,6 +14,7 @@ from pathlib import Path
 
 import yaml
 
+from vlndist.algos.dagger import DAggerConfig
 from vlndist.data.features import ROOM_PREFIX, WEIGHTING
 from vlndist.env.config import EnvConfig
 
@@ -60,11 +61,13 @@ class Phase:
             raise ValueError(f"phase il_weight={self.il_weight!r} is invalid for algo={self.algo!r}: the imitation "
                              "term mixes into the RL algorithms (reinforce, sac); bc and dagger are imitation already")
 
-
-    @property
-    def teacher_beta(self) -> float:
-        """The rollouts' probability of the teacher's action outside DAgger's schedule: a bc phase's beta0,
-        0 for the RL algorithms (their rollouts sample the policy)."""
+    def rollout_beta(self, update: int) -> float:
+        """The rollouts' probability of the teacher's action at this phase's ``update`` (0-based): DAgger's
+        linear schedule from beta0 to beta_min over the phase; a bc phase's beta0 throughout (below 1: noise
+        injection); 0 for the RL algorithms, whose rollouts sample the policy and ignore it."""
+        if self.algo == "dagger":
+            return DAggerConfig(beta0=self.beta0, beta_min=self.beta_min, schedule="linear",
+                                decay_iterations=max(1, self.updates)).beta_at(update)
         return float(self.beta0) if self.algo == "bc" else 0.0
 
 

@@ -26,7 +26,6 @@ from pathlib import Path
 import numpy as np
 
 from vlndist import metrics
-from vlndist.algos.dagger import DAggerConfig
 from vlndist.data.paths import atomic_write_bytes
 
 from .config import TrainConfig
@@ -433,9 +432,7 @@ class _Driver:
                     continue  # done before the checkpoint this run resumed from
                 if config.time_budget_s and time.time() - t0 > config.time_budget_s:
                     break
-                dagger = DAggerConfig(beta0=phase.beta0, beta_min=phase.beta_min, schedule="linear",
-                                      decay_iterations=max(1, phase.updates))
-                beta = dagger.beta_at(u) if phase.algo == "dagger" else phase.teacher_beta
+                beta = phase.rollout_beta(u)
                 learner.set_lr(phase.lr or config.lr)
                 rollouts.start(MODE[phase.algo], beta, k)
                 if phase.algo in REPLAYED and replay is None:

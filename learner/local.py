@@ -22,7 +22,6 @@ from actors.evaluator import evaluate_split
 from actors.rollout import RolloutWorker
 from vlndist import metrics
 from vlndist.algos import REINFORCEConfig, SACDiscreteConfig
-from vlndist.algos.dagger import DAggerConfig
 from vlndist.data import DataDir
 from vlndist.data.features import FeatureStore, object_vocabulary
 from vlndist.data.paths import atomic_write_bytes, bytes_digest, cache_dir
@@ -353,11 +352,9 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
         for i, (phase, u) in enumerate(schedule):
             if i < step:
                 continue  # done before the checkpoint this run resumed from
-            dagger = DAggerConfig(beta0=phase.beta0, beta_min=phase.beta_min, schedule="linear",
-                                  decay_iterations=max(1, phase.updates))
             if config.time_budget_s and time.time() - t0 > config.time_budget_s:
                 break
-            beta = dagger.beta_at(u) if phase.algo == "dagger" else phase.teacher_beta
+            beta = phase.rollout_beta(u)
             learner.set_lr(phase.lr or config.lr)
             t_roll = time.time()
             episodes = worker.run(config.batch_episodes, MODE[phase.algo], beta=beta)[: config.batch_episodes]

@@ -310,6 +310,11 @@ def test_noisy_demonstrations_take_other_moves_and_keep_the_teachers_labels(defa
         assert 0.15 < np.mean(acts != labels) < 0.5  # 40% of the teacher's moves, fewer once STOP is due
         assert np.mean([e.metrics["sr"] for e in noisy]) > 0.6
         assert np.mean([len(e.record.actions) for e in noisy]) > np.mean([len(e.record.actions) for e in plain])
+    bc, dagger, rl = load_config(ROOT / "configs" / "smoke.yaml", [
+        "phases=[{algo: bc, updates: 4, beta0: 0.8}, {algo: dagger, updates: 4, beta0: 0.5, beta_min: 0.1}, "
+        "{algo: reinforce, updates: 4}]"]).phases
+    assert [bc.rollout_beta(u) for u in (0, 3)] == [0.8, 0.8] and rl.rollout_beta(0) == 0.0
+    assert [dagger.rollout_beta(u) for u in (0, 2, 4)] == pytest.approx([0.5, 0.3, 0.1])  # DAgger's linear schedule
     with pytest.raises(ValueError, match="phase beta0=1.5 is invalid"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 3, beta0: 1.5}]"])
     with pytest.raises(ValueError, match="beta_min=0.2 is invalid for algo='bc'"):
