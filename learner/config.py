@@ -7,6 +7,7 @@ Unknown keys and bad values are errors that name them. Paths may use ``${VAR}`` 
 from __future__ import annotations
 
 import copy
+import math
 import os
 import re
 from dataclasses import asdict, dataclass, field, fields
@@ -19,6 +20,7 @@ from vlndist.data.features import ROOM_PREFIX, WEIGHTING
 from vlndist.env.config import EnvConfig
 
 ALGOS = ("bc", "dagger", "reinforce", "sac")
+LR_SCHEDULES = ("constant", "cosine")
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
 
@@ -34,6 +36,9 @@ class Phase:
     beta0: float = 1.0
     beta_min: float = 0.0
     lr: float = 0.0  # the policy's learning rate in this phase; 0: the config's lr
+    # how the learning rate moves over the phase's updates: "constant", or "cosine" (half a cosine from the
+    # phase's rate at its first update down to 0 after its last, Loshchilov & Hutter 2017, SGDR, without restarts)
+    lr_schedule: str = "constant"
     # reinforce / sac: weight of an imitation term added to the loss, the cross-entropy to the oracle's labels
     # along the sampled paths: the "combination of Imitation Learning and Reinforcement Learning" that most R2R
     # agents train with (shared/papers/r2r-external-memory-contrastive-dagger.txt section 3.3, citing EnvDrop,
@@ -47,6 +52,9 @@ class Phase:
             raise ValueError(f"phase updates={self.updates!r} is invalid: expected an int >= 0")
         if isinstance(self.lr, bool) or not isinstance(self.lr, (int, float)) or not 0 <= self.lr < 1:
             raise ValueError(f"phase lr={self.lr!r} is invalid: expected a number in [0, 1) (0: the config's lr)")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"phase lr_schedule={self.lr_schedule!r} is invalid: expected one of "
+                             f"{', '.join(LR_SCHEDULES)}")
         for name in ("beta0", "beta_min"):
             b = getattr(self, name)
             if isinstance(b, bool) or not isinstance(b, (int, float)) or not 0 <= b <= 1:
@@ -60,6 +68,14 @@ class Phase:
         if self.il_weight and self.algo not in ("reinforce", "sac"):
             raise ValueError(f"phase il_weight={self.il_weight!r} is invalid for algo={self.algo!r}: the imitation "
                              "term mixes into the RL algorithms (reinforce, sac); bc and dagger are imitation already")
+
+    def learning_rate(self, update: int, base: float) -> float:
+        """The policy's learning rate at this phase's ``update`` (0-based): the phase's ``lr`` (or ``base``,
+        the config's, where the phase sets none), scaled by the phase's ``lr_schedule``."""
+        lr = self.lr or base
+        if self.lr_schedule == "cosine":
+            lr *= 0.5 * (1.0 + math.cos(math.pi * min(update, self.updates) / max(1, self.updates)))
+        return lr
 
     def rollout_beta(self, update: int) -> float:
         """The rollouts' probability of the teacher's action at this phase's ``update`` (0-based): DAgger's

@@ -433,7 +433,7 @@ class _Driver:
                 if config.time_budget_s and time.time() - t0 > config.time_budget_s:
                     break
                 beta = phase.rollout_beta(u)
-                learner.set_lr(phase.lr or config.lr)
+                learner.set_lr(phase.learning_rate(u, config.lr))
                 rollouts.start(MODE[phase.algo], beta, k)
                 if phase.algo in REPLAYED and replay is None:
                     replay = self._make_replay(make_replay_server, replay_actor_name, counters, replay_snapshot, pool)

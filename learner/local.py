@@ -355,7 +355,7 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
             if config.time_budget_s and time.time() - t0 > config.time_budget_s:
                 break
             beta = phase.rollout_beta(u)
-            learner.set_lr(phase.lr or config.lr)
+            learner.set_lr(phase.learning_rate(u, config.lr))
             t_roll = time.time()
             episodes = worker.run(config.batch_episodes, MODE[phase.algo], beta=beta)[: config.batch_episodes]
             t_learn = time.time()

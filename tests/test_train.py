@@ -319,3 +319,13 @@ def test_noisy_demonstrations_take_other_moves_and_keep_the_teachers_labels(defa
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 3, beta0: 1.5}]"])
     with pytest.raises(ValueError, match="beta_min=0.2 is invalid for algo='bc'"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 3, beta0: 0.8, beta_min: 0.2}]"])
+
+
+def test_cosine_learning_rate_schedule_runs_from_the_phases_rate_to_zero():
+    bc, rl = load_config(ROOT / "configs" / "smoke.yaml", [
+        "phases=[{algo: bc, updates: 4, lr_schedule: cosine}, {algo: reinforce, updates: 4, lr: 0.0001}]"]).phases
+    assert [bc.learning_rate(u, 1e-3) for u in range(5)] == pytest.approx(
+        [1e-3, 1e-3 * (2 + 2 ** 0.5) / 4, 5e-4, 1e-3 * (2 - 2 ** 0.5) / 4, 0.0])
+    assert [rl.learning_rate(u, 1e-3) for u in (0, 3, 10)] == [1e-4] * 3  # constant: the phase's own rate
+    with pytest.raises(ValueError, match="phase lr_schedule='linear' is invalid"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 3, lr_schedule: linear}]"])
