@@ -1,9 +1,9 @@
 # The README's main job: a Tree-Transformer on the synthetic world in the tree action space, trained by
-# behaviour cloning on noise-injected demonstrations (beta0 0.8: a fifth of the teacher's moves replaced by a random
-# other move, every step labelled by the teacher, so the policy is shown how to get back; DART), then REINFORCE
-# (tree-nDTW reward) at a tenth of the BC learning rate until the time budget. Measured (ninth session, idle 2-core
-# machine): val_unseen SR 0.465 / val_seen 0.404, against 0.354 / 0.331 with plain demonstrations
-# (docs/RESULTS.md). The world has 64 training houses (the default world's 16 are too few for the policy to
+# behaviour cloning on noise-injected demonstrations for the whole time budget (beta0 0.6: two in five of the
+# teacher's moves replaced by a random other move, every step labelled by the teacher, so the policy is shown how
+# to get back; DART). Tenth session, one thread beside another run: val_unseen SR 0.504 for this config, against
+# 0.442 at beta0 0.8 and 0.398 at 0.4, and 0.492 with REINFORCE after 1,200 BC updates (docs/RESULTS.md, which has
+# the end-to-end figure). The world has 64 training houses (the default world's 16 are too few for the policy to
 # generalise). Object features share the instruction words' embeddings.
 name: quickstart
 data: synthetic
@@ -21,8 +21,7 @@ envs: 32
 batch_episodes: 32
 lr: 0.001
 phases:
-  - {algo: bc, updates: 1200, beta0: 0.8}
-  - {algo: reinforce, updates: 5000, lr: 0.0001}
+  - {algo: bc, updates: 10000, beta0: 0.6}  # the 780 s budget ends it (about 1,600 updates on 2 cores)
 eval_every: 400
 eval_limit: 192
 checkpoint_every: 500
