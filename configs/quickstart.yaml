@@ -2,8 +2,8 @@
 # behaviour cloning on noise-injected demonstrations for the whole time budget (beta0 0.6: two in five of the
 # teacher's moves replaced by a random other move, every step labelled by the teacher, so the policy is shown how
 # to get back; DART). Tenth session, one thread beside another run: val_unseen SR 0.504 for this config, against
-# 0.442 at beta0 0.8 and 0.398 at 0.4, and 0.492 with REINFORCE after 1,200 BC updates (docs/RESULTS.md, which has
-# the end-to-end figure). The world has 64 training houses (the default world's 16 are too few for the policy to
+# 0.442 at beta0 0.8 and 0.398 at 0.4, and 0.492 with REINFORCE after 1,200 BC updates. End to end on the idle
+# 2-core machine: 2,309 updates, val_seen 0.531 / val_unseen 0.467 (docs/RESULTS.md). The world has 64 training houses (the default world's 16 are too few for the policy to
 # generalise). Object features share the instruction words' embeddings.
 name: quickstart
 data: synthetic
@@ -21,7 +21,7 @@ envs: 32
 batch_episodes: 32
 lr: 0.001
 phases:
-  - {algo: bc, updates: 10000, beta0: 0.6}  # the 780 s budget ends it (about 1,600 updates on 2 cores)
+  - {algo: bc, updates: 10000, beta0: 0.6}  # the 780 s budget ends it (about 2,300 updates on 2 idle cores)
 eval_every: 400
 eval_limit: 192
 checkpoint_every: 500
