@@ -329,3 +329,12 @@ def test_cosine_learning_rate_schedule_runs_from_the_phases_rate_to_zero():
     assert [rl.learning_rate(u, 1e-3) for u in (0, 3, 10)] == [1e-4] * 3  # constant: the phase's own rate
     with pytest.raises(ValueError, match="phase lr_schedule='linear' is invalid"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 3, lr_schedule: linear}]"])
+
+
+def test_every_shipped_config_loads_and_names_its_own_file():
+    paths = sorted((ROOT / "configs").glob("*.yaml"))
+    assert len(paths) >= 8
+    for path in paths:
+        config = load_config(path, [])  # an unknown key or a bad value raises, naming it
+        assert config.name == path.stem, path
+        assert config.phases and all(p.updates > 0 for p in config.phases), path
