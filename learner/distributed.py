@@ -99,6 +99,26 @@ class RolloutPool:
         self.dropped_candidates[i] = frag.dropped_candidates
         return i, frag
 
+    def settle(self, timeout: float = 2.0) -> None:
+        """At the end of a run: count the workers whose call still in flight has failed, deaths that the
+        training loop, which asks for no more fragments, would otherwise never see. Waits at most ``timeout``
+        seconds for the calls of live workers, which are left alone."""
+        import ray
+
+        if not self.inflight:
+            return
+        ready, _ = ray.wait(list(self.inflight), num_returns=len(self.inflight), timeout=timeout)
+        for ref in ready:
+            i = self.inflight.pop(ref)
+            try:
+                ray.get(ref)
+            except _actor_errors() as e:
+                if not self.restarting[i]:
+                    self.failures += 1
+                    self.restarts += 1
+                    self.restarting[i] = True
+                    self.say(f"vlndist: rollout worker {i} failed at the end of the run ({_describe(e)})")
+
     def _count(self, i: int, why: str) -> None:
         self.failures += 1
         self.restarts += 1
@@ -473,6 +493,7 @@ class _Driver:
                     save_checkpoint(run, step, learner, {"best": best, "best_sr": best_sr,
                                                          "run_id": tracker.run.info.run_id,
                                                          "episodes": rollouts.episodes, "replay": replay})
+            pool.settle()  # a worker that died after its last fragment is counted too
             pool.shutdown()  # the final evaluation needs the CPUs more than the rollouts do
             if best is None or step % config.eval_every:
                 summary, _ = evaluate(config.select_split, *rollouts.weights)
