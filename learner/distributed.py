@@ -113,18 +113,17 @@ class RolloutPool:
             try:
                 ray.get(ref)
             except _actor_errors() as e:
-                if not self.restarting[i]:
-                    self.failures += 1
-                    self.restarts += 1
+                if not self.restarting[i]:  # the run is over: counted, but no longer a reason to stop it
+                    self._count(i, f"at the end of the run: {_describe(e)}", enforce=False)
                     self.restarting[i] = True
-                    self.say(f"vlndist: rollout worker {i} failed at the end of the run ({_describe(e)})")
 
-    def _count(self, i: int, why: str) -> None:
+    def _count(self, i: int, why: str, enforce: bool = True) -> None:
+        """Count worker ``i``'s failure; with ``enforce``, raise once there are more than max_worker_failures."""
         self.failures += 1
         self.restarts += 1
         self.say(f"vlndist: rollout worker {i} failed ({why}); restarting it "
                  f"({self.failures}/{self.max_failures} failures allowed by max_worker_failures)")
-        if self.failures > self.max_failures:
+        if enforce and self.failures > self.max_failures:
             raise WorkerFailures(f"rollout workers failed {self.failures} times, more than max_worker_failures="
                                  f"{self.max_failures}; last: worker {i}: {why}")
 
