@@ -64,10 +64,14 @@ class Variant:
 
 # --- base configs: one per table family; every variant of a family shares phases, updates, lr, sizes -------
 FULL_BASES = {
-    # the quickstart job (BC, then REINFORCE at lr 1e-4, where the reward matters) with a fixed number of
-    # updates instead of its time budget: about what the quickstart fits in 780 s
+    # the quickstart job (behaviour cloning on noise-injected demonstrations, beta0 0.6, so every variant
+    # is shown wrong turns and how the teacher gets back from them), then REINFORCE at lr 1e-4 so the reward
+    # matters (Table 3), with fixed update counts instead of a time budget. Until the eleventh session the
+    # BC phase was clean (beta0 1: gold paths only) with 1,000 REINFORCE updates; docs/RESULTS.md keeps those
+    # tables as the "clean-BC protocol"
     "tree": ("configs/quickstart.yaml", ["time_budget_s=0", "eval_every=200", "checkpoint_every=100000",
-                                         "phases=[{algo: bc, updates: 1200}, {algo: reinforce, updates: 1000, lr: 0.0001}]"]),
+                                         "phases=[{algo: bc, updates: 1200, beta0: 0.6}, "
+                                         "{algo: reinforce, updates: 400, lr: 0.0001}]"]),
     # AST/AVAST: BC (Table 1); Table 2 variants replace the phases with BC then RL (same for all four rows)
     "avast": ("configs/synthetic_ast_bc.yaml", ["time_budget_s=0", "phases=[{algo: bc, updates: 1500}]",
                                                 "eval_every=300", "checkpoint_every=100000"]),
