@@ -44,6 +44,10 @@ class Phase:
     # agents train with (shared/papers/r2r-external-memory-contrastive-dagger.txt section 3.3, citing EnvDrop,
     # Tan et al. 2019, whose loss is L_RL + il_weight L_IL); 0: pure RL
     il_weight: float = 0.0
+    # sac: the phase's first N updates train the critics only (no actor or temperature step), so that the actor
+    # starts from Q-values of the policy it fine-tunes rather than from untrained Q heads (a critic warm-up, as
+    # in actor-critic fine-tuning from a pre-trained policy: Nair et al. 2020, AWAC, section 4)
+    critic_warmup: int = 0
 
     def __post_init__(self):
         if self.algo not in ALGOS:
@@ -65,6 +69,11 @@ class Phase:
         if self.algo == "bc" and self.beta_min != 0.0:
             raise ValueError(f"phase beta_min={self.beta_min!r} is invalid for algo='bc': a bc phase keeps beta0 "
                              "throughout (beta_min is DAgger's floor)")
+        if not isinstance(self.critic_warmup, int) or isinstance(self.critic_warmup, bool) or self.critic_warmup < 0:
+            raise ValueError(f"phase critic_warmup={self.critic_warmup!r} is invalid: expected an int >= 0")
+        if self.critic_warmup and self.algo != "sac":
+            raise ValueError(f"phase critic_warmup={self.critic_warmup!r} is invalid for algo={self.algo!r}: only a "
+                             "sac phase has critics to warm up")
         if self.il_weight and self.algo not in ("reinforce", "sac"):
             raise ValueError(f"phase il_weight={self.il_weight!r} is invalid for algo={self.algo!r}: the imitation "
                              "term mixes into the RL algorithms (reinforce, sac); bc and dagger are imitation already")
@@ -76,6 +85,15 @@ class Phase:
         if self.lr_schedule == "cosine":
             lr *= 0.5 * (1.0 + math.cos(math.pi * min(update, self.updates) / max(1, self.updates)))
         return lr
+
+    def learner_options(self, update: int) -> dict:
+        """What ``Learner.update`` needs from this phase at its ``update`` (0-based), the same for both drivers:
+        the imitation weight; for sac, ``sync_target`` at the phase's first update (the target critics start as
+        a copy of the policy being fine-tuned, not of whatever they were when the previous phases began) and
+        ``critic_only`` during the critic warm-up."""
+        sac = self.algo == "sac"
+        return {"il_weight": self.il_weight, "sync_target": sac and update == 0,
+                "critic_only": sac and update < self.critic_warmup}
 
     def rollout_beta(self, update: int) -> float:
         """The rollouts' probability of the teacher's action at this phase's ``update`` (0-based): DAgger's
@@ -125,6 +143,11 @@ class TrainConfig:
     demo_episodes: int = 0  # SAC-discrete: teacher episodes put in the demonstration store (RECED / R2D3)
     demo_ratio: float = 0.0  # ... and their share of each sampled batch
     sac_tau: float = 0.005
+    # SAC-discrete's temperature: its value at the first update, and the target entropy per state as a share of
+    # log |A(s)| (Christodoulou 2019 uses 0.98; a policy fine-tuned after imitation wants far less, or the
+    # temperature spreads it towards uniform: docs/TRAINING.md)
+    sac_init_alpha: float = 1.0
+    sac_target_entropy: float = 0.98
     register_model: str = ""  # MLflow registry: register the selected policy under this name ("" = do not)
     register_alias: str = "champion"  # ... and point this alias at the new version
     # --- distributed training on Ray (learner/distributed.py); ignored by local mode ---------------------
@@ -172,6 +195,22 @@ class TrainConfig:
                              "or cuda:N")
         if not (isinstance(self.lr, (int, float)) and self.lr > 0):
             raise ValueError(f"config lr={self.lr!r} is invalid: expected a positive number")
+        self.sac_config  # validates the SAC-discrete options, naming a bad one
+
+    @property
+    def sac_config(self):
+        """The SAC-discrete loss's options from this config (``sac_*`` keys, ``gamma``; the demonstration term
+        on when there are demonstrations)."""
+        from vlndist.algos import SACDiscreteConfig
+
+        keys = {"tau": "sac_tau", "init_alpha": "sac_init_alpha", "target_entropy_scale": "sac_target_entropy",
+                "gamma": "gamma"}
+        try:
+            return SACDiscreteConfig(**{k: getattr(self, v) for k, v in keys.items()},
+                                     demo_coef=1.0 if self.demo_episodes else 0.0)
+        except ValueError as e:
+            name = str(e).split(" ", 1)[0]
+            raise ValueError(f"config {keys.get(name, name)}: {e}") from None
 
     @property
     def synth_config(self):

@@ -462,10 +462,10 @@ class _Driver:
                 if phase.algo in REPLAYED:
                     held = replay.extend(records)
                     sampled = replay.sample(config.batch_episodes)
-                    stats = learner.update(sampled.records, phase.algo, demo=sampled.is_demo, il_weight=phase.il_weight)
+                    stats = learner.update(sampled.records, phase.algo, demo=sampled.is_demo, **phase.learner_options(u))
                     stats["replay/size"] = held["steps"]
                 else:
-                    stats = learner.update(records, phase.algo, il_weight=phase.il_weight)
+                    stats = learner.update(records, phase.algo, **phase.learner_options(u))
                 rollouts.publish(learner.version, learner.weights())
                 step += 1
                 if step % 10 == 0:

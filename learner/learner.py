@@ -107,15 +107,23 @@ class Learner:
         return torch.from_numpy(out).to(self.device)
 
     def update(self, episodes: list[EpisodeRecord], algo: str, demo: np.ndarray | None = None,
-               il_weight: float = 0.0) -> dict:
+               il_weight: float = 0.0, sync_target: bool = False, critic_only: bool = False) -> dict:
         """One optimiser step on these episodes with the named algorithm; returns the named losses.
         ``demo`` (bool per episode): expert demonstrations, for SAC-discrete's demonstration term.
         ``il_weight`` (reinforce / sac): adds ``il_weight x`` the cross-entropy to the stored oracle labels
-        along the episodes' own paths (steps without a label left out), the IL + RL mixture (Phase)."""
+        along the episodes' own paths (steps without a label left out), the IL + RL mixture (Phase).
+        SAC-discrete only: ``sync_target`` first copies the policy into the target network (a SAC phase after
+        imitation starts its TD targets from the policy it fine-tunes); ``critic_only`` steps the critic and
+        demonstration terms alone (the actor and the temperature wait: ``Phase.critic_warmup``).
+        ``Phase.learner_options`` gives all three."""
         if algo not in ALGOS:
             raise ValueError(f"unknown algorithm {algo!r}; expected one of {', '.join(ALGOS)}")
         if il_weight and algo not in ("reinforce", "sac"):  # checked before any work is done
             raise ValueError(f"il_weight={il_weight!r} mixes imitation into reinforce or sac, not {algo!r}")
+        if (sync_target or critic_only) and algo != "sac":
+            raise ValueError(f"sync_target / critic_only are SAC-discrete's, not {algo!r}'s")
+        if sync_target:
+            algos.soft_update(self.target, self.policy, 1.0)
         self.policy.train()
         out, x, valid = self._forward(episodes)
         T = valid.shape[1]
@@ -141,6 +149,8 @@ class Learner:
             losses = algos.reinforce_loss(out.logits, mask, out.value, actions, rewards, valid, self.reinforce,
                                           behaviour_logp=behaviour)
         loss = losses["loss"]
+        if critic_only:
+            loss = losses["critic"] + self.sac.demo_coef * losses["demo"]
         stats = {f"train/{algo}_{k}": float(v.detach() if torch.is_tensor(v) else v) for k, v in losses.items()}
         if il_weight:
             labels = self._pad(episodes, "oracle_actions", T, np.int64)
@@ -164,7 +174,7 @@ class Learner:
         stats["train/grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.grad_clip))
         self.optimizer.step()
         if algo == "sac":
-            if self.sac.learn_alpha:
+            if self.sac.learn_alpha and not critic_only:
                 self.alpha_optimizer.step()
             algos.soft_update(self.target, self.policy, self.sac.tau)
         self.updates += 1

@@ -21,7 +21,7 @@ import torch
 from actors.evaluator import evaluate_split
 from actors.rollout import RolloutWorker
 from vlndist import metrics
-from vlndist.algos import REINFORCEConfig, SACDiscreteConfig
+from vlndist.algos import REINFORCEConfig
 from vlndist.data import DataDir
 from vlndist.data.features import FeatureStore, object_vocabulary
 from vlndist.data.paths import atomic_write_bytes, bytes_digest, cache_dir
@@ -297,8 +297,7 @@ def prepare_run(config: TrainConfig, out: Path | None) -> RunSetup:
     learner = Learner(policy, data, config.train_split, env_config.replace(shuffle=True), vocab, features,
                       config.batch_episodes, lr=config.lr, grad_clip=config.grad_clip,
                       reinforce=REINFORCEConfig(gamma=config.gamma, ent_coef=config.entropy), ablate=config.ablate,
-                      sac=SACDiscreteConfig(gamma=config.gamma, tau=config.sac_tau,
-                                            demo_coef=1.0 if config.demo_episodes else 0.0),
+                      sac=config.sac_config,
                       device=resolve_device(config.learner_device))
     return RunSetup(run, data_dir, data, env_config, vocab, feature_options, features, policy, learner)
 
@@ -369,10 +368,10 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
                         replay.add(dataclasses.replace(demo.record, is_demo=True))
                 replay.extend([e.record for e in episodes])
                 batch = replay.sample_episodes(config.batch_episodes)
-                stats = learner.update(batch.records, phase.algo, demo=batch.is_demo, il_weight=phase.il_weight)
+                stats = learner.update(batch.records, phase.algo, demo=batch.is_demo, **phase.learner_options(u))
                 stats["replay/size"] = replay.size.steps
             else:
-                stats = learner.update([e.record for e in episodes], phase.algo, il_weight=phase.il_weight)
+                stats = learner.update([e.record for e in episodes], phase.algo, **phase.learner_options(u))
             worker.set_weights(learner.weights(), learner.version)
             step += 1
             progress.update(step, phase.algo, **{k.split("/")[-1]: v for k, v in stats.items()

@@ -247,6 +247,64 @@ def test_il_weight_adds_that_multiple_of_the_imitation_gradient(default_world):
     assert config.phases[0].il_weight == 0.2
 
 
+def test_sac_phase_syncs_its_target_at_the_start_and_warms_up_the_critics_alone(default_world):
+    """A SAC phase after imitation: its first update copies the policy into the target network (the target
+    made with the learner is the untrained policy), then soft-updates it; during ``critic_warmup`` the actor's
+    score head and the temperature do not move while the Q heads do. Phase.learner_options drives both."""
+    import torch
+
+    from learner.config import Phase
+
+    mc = {"hidden": 16, "heads": 2, "language_layers": 1, "cross_layers": 1, "ffn": 32}
+    learner, records = _learner_on("cpu", default_world, mc, mode="sample")
+    for _ in range(3):
+        learner.update(records, "bc")
+    tau = learner.sac.tau
+    before = {k: v.clone() for k, v in learner.policy.state_dict().items()}
+    stale = max(float((learner.target.state_dict()[k] - v).abs().max()) for k, v in before.items()
+                if v.is_floating_point())
+    assert stale > 1e-3  # BC moved the policy away from the target made at the start
+
+    phase = Phase(algo="sac", updates=5, critic_warmup=2)
+    assert [phase.learner_options(u) for u in (0, 1, 2)] == [
+        {"il_weight": 0.0, "sync_target": True, "critic_only": True},
+        {"il_weight": 0.0, "sync_target": False, "critic_only": True},
+        {"il_weight": 0.0, "sync_target": False, "critic_only": False}]
+    assert Phase(algo="bc", updates=5).learner_options(0) == {"il_weight": 0.0, "sync_target": False,
+                                                              "critic_only": False}
+    alpha0 = float(learner.log_alpha.detach())
+    stats = learner.update(records, "sac", **phase.learner_options(0))
+    after = {k: v.clone() for k, v in learner.policy.state_dict().items()}
+    for k, v in learner.target.state_dict().items():  # target = lerp(policy before, policy after, tau)
+        if v.is_floating_point():
+            torch.testing.assert_close(v, torch.lerp(before[k], after[k], tau), atol=1e-6, rtol=1e-5)
+    for k, v in after.items():
+        if k.startswith("score."):
+            assert torch.equal(v, before[k]), f"{k} moved during the critic warm-up"
+    assert any(not torch.equal(v, before[k]) for k, v in after.items() if k.startswith("q1_head."))
+    assert float(learner.log_alpha.detach()) == alpha0 and "train/sac_critic" in stats
+    learner.update(records, "sac", **phase.learner_options(2))  # after the warm-up the actor moves too
+    assert any(not torch.equal(v, after[k]) for k, v in learner.policy.state_dict().items() if k.startswith("score."))
+    assert float(learner.log_alpha.detach()) != alpha0
+    with pytest.raises(ValueError, match="sync_target / critic_only are SAC-discrete's, not 'bc'"):
+        learner.update(records, "bc", critic_only=True)
+    with pytest.raises(ValueError, match="phase critic_warmup=3 is invalid for algo='reinforce'"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: reinforce, updates: 5, critic_warmup: 3}]"])
+    with pytest.raises(ValueError, match="phase critic_warmup=-1 is invalid: expected an int >= 0"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: sac, updates: 5, critic_warmup: -1}]"])
+
+
+def test_sac_temperature_options_reach_the_loss_and_bad_values_name_the_key():
+    config = load_config(ROOT / "configs" / "smoke.yaml", ["sac_init_alpha=0.02", "sac_target_entropy=0.3",
+                                                           "demo_episodes=4"])
+    sac = config.sac_config
+    assert (sac.init_alpha, sac.target_entropy_scale, sac.tau, sac.demo_coef) == (0.02, 0.3, config.sac_tau, 1.0)
+    for key, value, why in (("sac_init_alpha", "0", "> 0.0"), ("sac_target_entropy", "1.5", "<= 1.0"),
+                            ("sac_tau", "-0.1", "> 0.0")):
+        with pytest.raises(ValueError, match=f"config {key}: .* must be {why}"):
+            load_config(ROOT / "configs" / "smoke.yaml", [f"{key}={value}"])
+
+
 def test_object_words_share_the_instruction_embedding(default_world):
     """object_words: a feature index whose token is an instruction word enters through that word's
     embedding (the feature_words buffer, saved and published with the weights); the ids are checked."""
