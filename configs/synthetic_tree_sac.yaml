@@ -1,0 +1,33 @@
+# SAC-discrete with expert demonstrations (RECED / R2D3) and the Tree-Transformer in the tree action space, on the
+# quickstart's world and model: 800 updates of noise-injected BC (beta0 0.6, as the quickstart), then SAC-discrete
+# at a tenth of the BC rate. The SAC phase starts its target critics from the BC policy, trains the critics alone
+# for its first 100 updates (critic_warmup), and keeps the temperature small (alpha 0.01 at the start, target
+# entropy 0.2 log |A(s)|): at SAC's usual alpha 1 and 0.98 log |A(s)| it spread the BC policy towards uniform
+# (val_seen SR 0.385 -> 0.203 in 400 updates, docs/RESULTS.md).
+name: synthetic_tree_sac
+data: synthetic
+synthetic_seed: 0
+synthetic: {train_houses: 64, val_seen_paths_per_house: 2}
+train_split: train
+select_split: val_seen
+eval_splits: [val_seen, val_unseen]
+env: {action_space: tree, tree_k: 5, reward: tree_ndtw, max_steps: 15}
+model: tree_transformer
+model_config: {hidden: 64, heads: 4, language_layers: 1, cross_layers: 2, ffn: 128, feature_dropout: 0.2,
+               object_words: true}
+feature_dim: 128
+envs: 32
+batch_episodes: 32
+lr: 0.001
+demo_episodes: 512
+demo_ratio: 0.25
+sac_init_alpha: 0.01
+sac_target_entropy: 0.2
+phases:
+  - {algo: bc, updates: 800, beta0: 0.6}
+  - {algo: sac, updates: 1000, lr: 0.0001, critic_warmup: 100}  # the 780 s budget ends it
+eval_every: 200
+eval_limit: 192
+checkpoint_every: 500
+time_budget_s: 780
+seed: 0
