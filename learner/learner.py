@@ -113,8 +113,10 @@ class Learner:
         ``il_weight`` (reinforce / sac): adds ``il_weight x`` the cross-entropy to the stored oracle labels
         along the episodes' own paths (steps without a label left out), the IL + RL mixture (Phase).
         SAC-discrete only: ``sync_target`` first copies the policy into the target network (a SAC phase after
-        imitation starts its TD targets from the policy it fine-tunes); ``critic_only`` steps the critic and
-        demonstration terms alone (the actor and the temperature wait: ``Phase.critic_warmup``).
+        imitation starts its TD targets from the policy it fine-tunes); ``critic_only`` steps the twin Q heads alone, on the
+        critic and demonstration terms (the shared encoder, the actor and the temperature wait:
+        ``Phase.critic_warmup``; letting the TD loss move the shared encoder while the Q heads were untrained
+        cut the sampled episodes' SR from 0.34 to 0.13 within 100 warm-up updates, docs/RESULTS.md).
         ``Phase.learner_options`` gives all three."""
         if algo not in ALGOS:
             raise ValueError(f"unknown algorithm {algo!r}; expected one of {', '.join(ALGOS)}")
@@ -171,6 +173,10 @@ class Learner:
         self.optimizer.zero_grad(set_to_none=True)
         self.alpha_optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if critic_only:
+            for name, p in self.policy.named_parameters():
+                if not self.policy.critic_parameter(name):
+                    p.grad = None
         stats["train/grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.grad_clip))
         self.optimizer.step()
         if algo == "sac":

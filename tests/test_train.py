@@ -249,8 +249,9 @@ def test_il_weight_adds_that_multiple_of_the_imitation_gradient(default_world):
 
 def test_sac_phase_syncs_its_target_at_the_start_and_warms_up_the_critics_alone(default_world):
     """A SAC phase after imitation: its first update copies the policy into the target network (the target
-    made with the learner is the untrained policy), then soft-updates it; during ``critic_warmup`` the actor's
-    score head and the temperature do not move while the Q heads do. Phase.learner_options drives both."""
+    made with the learner is the untrained policy), then soft-updates it; during ``critic_warmup`` only the
+    twin Q heads move (not the shared encoder, the actor's score head or the temperature). Phase.learner_options
+    drives both."""
     import torch
 
     from learner.config import Phase
@@ -278,10 +279,12 @@ def test_sac_phase_syncs_its_target_at_the_start_and_warms_up_the_critics_alone(
     for k, v in learner.target.state_dict().items():  # target = lerp(policy before, policy after, tau)
         if v.is_floating_point():
             torch.testing.assert_close(v, torch.lerp(before[k], after[k], tau), atol=1e-6, rtol=1e-5)
+    critic = {k for k, _ in learner.policy.named_parameters() if learner.policy.critic_parameter(k)}
+    assert critic and all(k.startswith(("q1_head.", "q2_head.")) for k in critic)
     for k, v in after.items():
-        if k.startswith("score."):
+        if k not in critic:
             assert torch.equal(v, before[k]), f"{k} moved during the critic warm-up"
-    assert any(not torch.equal(v, before[k]) for k, v in after.items() if k.startswith("q1_head."))
+    assert all(not torch.equal(after[k], before[k]) for k in critic if k.endswith("weight"))
     assert float(learner.log_alpha.detach()) == alpha0 and "train/sac_critic" in stats
     learner.update(records, "sac", **phase.learner_options(2))  # after the warm-up the actor moves too
     assert any(not torch.equal(v, after[k]) for k, v in learner.policy.state_dict().items() if k.startswith("score."))

@@ -95,6 +95,12 @@ class Policy(nn.Module):
     """Base class: subclasses set ``name`` and ``config`` and implement the methods in the module doc."""
 
     name = "policy"
+    # the modules of SAC-discrete's twin critics: what a critic warm-up trains (``critic_parameter``)
+    CRITIC_HEADS = ("q1_head", "q2_head")
+
+    def critic_parameter(self, name: str) -> bool:
+        """Whether the parameter ``name`` (as in ``named_parameters``) belongs to one of the twin Q heads."""
+        return name.split(".", 1)[0] in self.CRITIC_HEADS
 
     def __init__(self, config, vocab_size: int, feature_dim: int):
         super().__init__()
