@@ -115,8 +115,8 @@ class Learner:
         SAC-discrete only: ``sync_target`` first copies the policy into the target network (a SAC phase after
         imitation starts its TD targets from the policy it fine-tunes); ``critic_only`` steps the twin Q heads alone, on the
         critic and demonstration terms (the shared encoder, the actor and the temperature wait:
-        ``Phase.critic_warmup``; letting the TD loss move the shared encoder while the Q heads were untrained
-        cut the sampled episodes' SR from 0.34 to 0.13 within 100 warm-up updates, docs/RESULTS.md).
+        ``Phase.critic_warmup``), so the warm-up leaves the policy's decisions exactly as the earlier phases left
+        them.
         ``Phase.learner_options`` gives all three."""
         if algo not in ALGOS:
             raise ValueError(f"unknown algorithm {algo!r}; expected one of {', '.join(ALGOS)}")
