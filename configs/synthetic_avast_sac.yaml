@@ -1,8 +1,10 @@
 # SAC-discrete with expert demonstrations (RECED, the AVAST paper's section 5) and AVAST (the VRNN tracker, ELBO as
 # an auxiliary loss) in the panoramic space, on the quickstart's world: 2,000 updates of noise-injected BC (beta0
-# 0.8, as configs/synthetic_avast_dagger.yaml), then SAC-discrete at a tenth of the BC rate, its target critics
-# started from the BC policy, the critics trained alone for the first 100 updates, and a small temperature (alpha
-# 0.01 at the start, target entropy 0.2 log |A(s)|).
+# 0.8, as configs/synthetic_avast_dagger.yaml), then SAC-discrete at a tenth of the BC rate with an imitation term
+# (il_weight 0.5), its target critics started from the BC policy, the Q heads trained alone for the first 100
+# updates, and a small temperature (alpha 0.01 at the start, target entropy 0.2 log |A(s)|). Eleventh session, one
+# thread beside another run: val_unseen SR 0.400, the final SAC policy (update 3,504) kept; the selection SR went
+# from 0.427 after BC to 0.443-0.458 in the SAC phase. Without the imitation term SAC lowered it (docs/RESULTS.md).
 name: synthetic_avast_sac
 data: synthetic
 synthetic_seed: 0
@@ -23,7 +25,7 @@ sac_init_alpha: 0.01
 sac_target_entropy: 0.2
 phases:
   - {algo: bc, updates: 2000, beta0: 0.8}
-  - {algo: sac, updates: 2000, lr: 0.0001, critic_warmup: 100}  # the 780 s budget ends it
+  - {algo: sac, updates: 2000, lr: 0.0001, critic_warmup: 100, il_weight: 0.5}  # the 780 s budget ends it
 eval_every: 250
 eval_limit: 192
 checkpoint_every: 500
