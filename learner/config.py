@@ -44,9 +44,9 @@ class Phase:
     # agents train with (shared/papers/r2r-external-memory-contrastive-dagger.txt section 3.3, citing EnvDrop,
     # Tan et al. 2019, whose loss is L_RL + il_weight L_IL); 0: pure RL
     il_weight: float = 0.0
-    # sac: the phase's first N updates train the critics only (no actor or temperature step), so that the actor
-    # starts from Q-values of the policy it fine-tunes rather than from untrained Q heads (a critic warm-up, as
-    # in actor-critic fine-tuning from a pre-trained policy: Nair et al. 2020, AWAC, section 4)
+    # sac: the phase's first N updates step the twin Q heads alone (the shared encoder, the actor and the
+    # temperature wait), so that the actor starts from Q-values of the policy it fine-tunes rather than from Q
+    # heads that the earlier imitation phases never trained
     critic_warmup: int = 0
 
     def __post_init__(self):

@@ -113,10 +113,9 @@ class Learner:
         ``il_weight`` (reinforce / sac): adds ``il_weight x`` the cross-entropy to the stored oracle labels
         along the episodes' own paths (steps without a label left out), the IL + RL mixture (Phase).
         SAC-discrete only: ``sync_target`` first copies the policy into the target network (a SAC phase after
-        imitation starts its TD targets from the policy it fine-tunes); ``critic_only`` steps the twin Q heads alone, on the
-        critic and demonstration terms (the shared encoder, the actor and the temperature wait:
-        ``Phase.critic_warmup``), so the warm-up leaves the policy's decisions exactly as the earlier phases left
-        them.
+        imitation starts its TD targets from the policy it fine-tunes); ``critic_only`` steps the twin Q heads
+        alone, on the critic and demonstration terms (the shared encoder, the actor and the temperature wait:
+        ``Phase.critic_warmup``), so the warm-up leaves the policy's decisions as the earlier phases left them.
         ``Phase.learner_options`` gives all three."""
         if algo not in ALGOS:
             raise ValueError(f"unknown algorithm {algo!r}; expected one of {', '.join(ALGOS)}")
