@@ -125,6 +125,9 @@ class TrainConfig:
     batch_episodes: int = 32
     lr: float = 3e-4
     grad_clip: float = 2.0
+    # exponential moving average of the weights for evaluation, selection and the saved policy (0: off; else
+    # its decay, e.g. 0.998: an average over about the last 500 updates); rollouts act with the live weights
+    weight_average: float = 0.0
     entropy: float = 0.01
     gamma: float = 0.95
     phases: list = field(default_factory=lambda: [{"algo": "bc", "updates": 200}])
@@ -193,6 +196,10 @@ class TrainConfig:
                 and re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.learner_device)):
             raise ValueError(f"config learner_device={self.learner_device!r} is invalid: expected auto, cpu, cuda "
                              "or cuda:N")
+        if isinstance(self.weight_average, bool) or not isinstance(self.weight_average, (int, float)) \
+                or not 0.0 <= self.weight_average < 1.0:
+            raise ValueError(f"config weight_average={self.weight_average!r} is invalid: expected a decay in [0, 1) "
+                             "(0: off)")
         if not (isinstance(self.lr, (int, float)) and self.lr > 0):
             raise ValueError(f"config lr={self.lr!r} is invalid: expected a positive number")
         self.sac_config  # validates the SAC-discrete options, naming a bad one

@@ -443,6 +443,11 @@ class _Driver:
         rollouts = Collector(pool, per_worker, config.max_policy_lag, counters)
         rollouts.episodes = episodes_done
         rollouts.publish(learner.version, learner.weights())
+
+        def eval_weights():  # (version, weights ref) to evaluate: the published ones, or the weight average
+            if learner.average is None:
+                return rollouts.weights
+            return learner.version, ray.put(learner.eval_weights())
         replay = None
         schedule = [(k, phase, u) for k, phase in enumerate(config.phases) for u in range(phase.updates)]
         try:
@@ -477,14 +482,14 @@ class _Driver:
                     stats.update(self._counters(pool, counters))
                     tracker.log(stats, step)
                 if step % config.eval_every == 0:
-                    summary, _ = evaluate(config.select_split, *rollouts.weights)
+                    summary, _ = evaluate(config.select_split, *eval_weights())
                     tracker.log(_eval_metrics(f"eval/{config.select_split}", summary), step)
                     say(f"[{time.time() - t0:6.0f}s] update {step:5d} {phase.algo:9s} "
                         f"{config.select_split} SR {summary['sr']:.3f} SPL {summary['spl']:.3f} "
                         f"nDTW {summary['ndtw']:.3f}  restarts {pool.restarts}")
                     if summary["sr"] > best_sr:
-                        best_sr, best = summary["sr"], learner.weights()
-                        policy.save(run / "policy", vocab, {"feature_options": feature_options,
+                        best_sr, best = summary["sr"], learner.eval_weights()
+                        learner.eval_policy.save(run / "policy", vocab, {"feature_options": feature_options,
                                                             "env": config.env, "update": step})
                 if step % config.checkpoint_every == 0:
                     if replay is not None:
@@ -495,10 +500,10 @@ class _Driver:
             pool.settle()  # a worker that died after its last fragment is counted too
             pool.shutdown()  # the final evaluation needs the CPUs more than the rollouts do
             if best is None or step % config.eval_every:
-                summary, _ = evaluate(config.select_split, *rollouts.weights)
+                summary, _ = evaluate(config.select_split, *eval_weights())
                 if summary["sr"] > best_sr:
-                    best_sr, best = summary["sr"], learner.weights()
-                    policy.save(run / "policy", vocab, {"feature_options": feature_options, "env": config.env,
+                    best_sr, best = summary["sr"], learner.eval_weights()
+                    learner.eval_policy.save(run / "policy", vocab, {"feature_options": feature_options, "env": config.env,
                                                         "update": step})
             policy.load_state_dict(best)
             best_ref = ray.put(best)

@@ -47,9 +47,13 @@ class Learner:
     def __init__(self, policy: Policy, data: DataDir, split: str, env_config: EnvConfig, vocab,
                  features: FeatureStore, batch_episodes: int, lr: float = 1e-4, grad_clip: float = 2.0,
                  reinforce: "algos.REINFORCEConfig | None" = None, ablate: str = "none",
-                 sac: "algos.SACDiscreteConfig | None" = None, device: str | torch.device = "cpu"):
+                 sac: "algos.SACDiscreteConfig | None" = None, device: str | torch.device = "cpu",
+                 weight_average: float = 0.0):
         """``device``: where the policy trains (the inputs are built on the CPU and moved there once per
-        update); :meth:`weights` are always CPU tensors, for rollout workers and checkpoints."""
+        update); :meth:`weights` are always CPU tensors, for rollout workers and checkpoints.
+        ``weight_average`` (0 = off, else a decay in (0, 1)): keep an exponential moving average of the
+        weights (Polyak and Juditsky 1992; :meth:`eval_weights`), which is what evaluation, selection and the
+        saved policy use; rollouts still act with the live weights."""
         self.device = torch.device(device)
         self.policy = policy.to(self.device)
         env = BatchEnv(data, split, batch_episodes, env_config, vocab=vocab, autoreset=False)
@@ -66,6 +70,11 @@ class Learner:
         alpha = algos.init_log_alpha(self.sac)
         self.log_alpha = torch.nn.Parameter(alpha.detach().to(self.device), requires_grad=alpha.requires_grad)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=lr)
+        if isinstance(weight_average, bool) or not isinstance(weight_average, (int, float)) \
+                or not 0.0 <= weight_average < 1.0:
+            raise ValueError(f"weight_average must be a decay in [0, 1) (0: off), got {weight_average!r}")
+        self.weight_average = float(weight_average)
+        self.average = copy.deepcopy(policy).eval().requires_grad_(False) if weight_average else None
         self.version = 0
         self.updates = 0
 
@@ -88,9 +97,12 @@ class Learner:
 
     def state(self) -> dict:
         """What a checkpoint needs beyond the weights: optimiser states, the SAC target and temperature."""
-        return {"optimizer": self.optimizer.state_dict(), "alpha_optimizer": self.alpha_optimizer.state_dict(),
-                "log_alpha": self.log_alpha.detach().cpu().clone(),
-                "target": _cpu(self.target.state_dict())}
+        state = {"optimizer": self.optimizer.state_dict(), "alpha_optimizer": self.alpha_optimizer.state_dict(),
+                 "log_alpha": self.log_alpha.detach().cpu().clone(),
+                 "target": _cpu(self.target.state_dict())}
+        if self.average is not None:
+            state["average"] = _cpu(self.average.state_dict())
+        return state
 
     def load_state(self, state: dict) -> None:
         self.optimizer.load_state_dict(state["optimizer"])
@@ -98,6 +110,10 @@ class Learner:
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
         self.target.load_state_dict(state["target"])
+        if self.average is not None:
+            if "average" not in state:
+                raise ValueError("the checkpoint has no weight average, but the config sets weight_average")
+            self.average.load_state_dict(state["average"])
 
     def _pad(self, episodes, field: str, T: int, dtype) -> torch.Tensor:
         out = np.zeros((len(episodes), T), dtype=dtype)
@@ -182,6 +198,11 @@ class Learner:
             if self.sac.learn_alpha and not critic_only:
                 self.alpha_optimizer.step()
             algos.soft_update(self.target, self.policy, self.sac.tau)
+        if self.average is not None:
+            # the decay ramps up as (1 + n) / (10 + n) (as TensorFlow's ExponentialMovingAverage with
+            # num_updates), so the first updates are not averaged with the initial weights for long
+            n = self.updates
+            algos.soft_update(self.average, self.policy, 1.0 - min(self.weight_average, (1 + n) / (10 + n)))
         self.updates += 1
         self.version += 1
         self.policy.eval()
@@ -195,6 +216,15 @@ class Learner:
     def weights(self) -> dict:
         """The policy's state dict as CPU tensors (copies)."""
         return _cpu(self.policy.state_dict())
+
+    @property
+    def eval_policy(self) -> Policy:
+        """The module evaluation, selection and the saved policy use: the weight average when there is one."""
+        return self.policy if self.average is None else self.average
+
+    def eval_weights(self) -> dict:
+        """:attr:`eval_policy`'s state dict as CPU tensors (copies)."""
+        return _cpu(self.eval_policy.state_dict())
 
 
 def _cpu(state: dict) -> dict:

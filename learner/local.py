@@ -298,7 +298,7 @@ def prepare_run(config: TrainConfig, out: Path | None) -> RunSetup:
                       config.batch_episodes, lr=config.lr, grad_clip=config.grad_clip,
                       reinforce=REINFORCEConfig(gamma=config.gamma, ent_coef=config.entropy), ablate=config.ablate,
                       sac=config.sac_config,
-                      device=resolve_device(config.learner_device))
+                      device=resolve_device(config.learner_device), weight_average=config.weight_average)
     return RunSetup(run, data_dir, data, env_config, vocab, feature_options, features, policy, learner)
 
 
@@ -322,7 +322,7 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
         if split not in evaluators:
             evaluators[split] = RolloutWorker(data_dir, split, 64, eval_config, config.model, config.model_config,
                                               vocab, feature_options, seed=config.seed + 1, ablate=config.ablate)
-        evaluators[split].set_weights(learner.weights(), learner.version)
+        evaluators[split].set_weights(learner.eval_weights(), learner.version)
         return evaluators[split]
 
     resumed = load_checkpoint(run) if resume else None
@@ -391,8 +391,8 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
                     f"nDTW {summary['ndtw']:.3f}")
                 progress.figures[f"{config.select_split}_sr"] = summary["sr"]
                 if summary["sr"] > best_sr:
-                    best_sr, best = summary["sr"], learner.weights()
-                    policy.save(run / "policy", vocab, {"feature_options": feature_options,
+                    best_sr, best = summary["sr"], learner.eval_weights()
+                    learner.eval_policy.save(run / "policy", vocab, {"feature_options": feature_options,
                                                         "env": config.env, "update": step})
             if step % config.checkpoint_every == 0:
                 _boundary(worker, config, step)
@@ -403,8 +403,8 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
         if best is None or step % config.eval_every:
             summary, _ = evaluate_split(evaluator(config.select_split), config.eval_limit)
             if summary["sr"] > best_sr:
-                best_sr, best = summary["sr"], learner.weights()
-                policy.save(run / "policy", vocab, {"feature_options": feature_options, "env": config.env,
+                best_sr, best = summary["sr"], learner.eval_weights()
+                learner.eval_policy.save(run / "policy", vocab, {"feature_options": feature_options, "env": config.env,
                                                     "update": step})
         policy.load_state_dict(best)
         results = {}

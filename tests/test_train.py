@@ -173,7 +173,7 @@ def test_learner_device_is_resolved_and_checked():
             resolve_device("cuda")
 
 
-def _learner_on(device, default_world, model_config, mode="teacher"):
+def _learner_on(device, default_world, model_config, mode="teacher", **learner_options):
     import torch
 
     from actors.rollout import RolloutWorker
@@ -192,7 +192,7 @@ def _learner_on(device, default_world, model_config, mode="teacher"):
     worker = RolloutWorker(data.root, "train", 4, env, "tree_transformer", model_config, vocab, {"dim": 32}, seed=0)
     records = [e.record for e in worker.run(4, mode)]
     learner = Learner(policy, data, "train", env, vocab, FeatureStore.open(data.root, "objects", dim=32), 4,
-                      lr=1e-3, device=device)
+                      lr=1e-3, device=device, **learner_options)
     return learner, records
 
 
@@ -380,6 +380,51 @@ def test_noisy_demonstrations_take_other_moves_and_keep_the_teachers_labels(defa
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 3, beta0: 1.5}]"])
     with pytest.raises(ValueError, match="beta_min=0.2 is invalid for algo='bc'"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 3, beta0: 0.8, beta_min: 0.2}]"])
+
+
+def test_weight_average_follows_its_recursion_and_is_what_is_evaluated_and_saved(default_world, tmp_path):
+    """``weight_average`` d keeps avg <- d_n avg + (1 - d_n) theta_n after update n, d_n = min(d, (1 + n) /
+    (10 + n)); eval_weights() is that average (the live weights stay the rollouts'), it survives a
+    state() / load_state() round trip, and a training saves it as the selected policy."""
+    import torch
+    from safetensors.torch import load_file
+
+    mc = {"hidden": 16, "heads": 2, "language_layers": 1, "cross_layers": 1, "ffn": 32}
+    learner, records = _learner_on("cpu", default_world, mc, weight_average=0.9)
+    avg = learner.weights()
+    for n in range(4):
+        learner.update(records, "bc")
+        d = min(0.9, (1 + n) / (10 + n))
+        avg = {k: d * v + (1 - d) * learner.weights()[k] if v.is_floating_point() else v for k, v in avg.items()}
+    got, live = learner.eval_weights(), learner.weights()
+    for k, v in avg.items():
+        torch.testing.assert_close(got[k], v, atol=1e-6, rtol=1e-5)
+    assert max(float((got[k] - live[k]).abs().max()) for k in live if live[k].is_floating_point()) > 1e-4
+    assert learner.eval_policy is learner.average
+    state = learner.state()
+    other, _ = _learner_on("cpu", default_world, mc, weight_average=0.9)
+    other.load_state(state)
+    assert all(torch.equal(other.eval_weights()[k], got[k]) for k in got)
+    plain, _ = _learner_on("cpu", default_world, mc)
+    assert plain.eval_policy is plain.policy and "average" not in plain.state()
+    with pytest.raises(ValueError, match="checkpoint has no weight average"):
+        other.load_state(plain.state())
+    with pytest.raises(ValueError, match="weight_average must be a decay in"):
+        _learner_on("cpu", default_world, mc, weight_average=1.0)
+    for bad in ("1.0", "-0.1", "true"):
+        with pytest.raises(ValueError, match=f"config weight_average={bad.title() if bad == 'true' else bad} is invalid"):
+            load_config(ROOT / "configs" / "smoke.yaml", [f"weight_average={bad}"])
+    # a training selects and saves the average: at the last update (checkpointed there) policy/ holds it
+    config = load_config(ROOT / "configs" / "smoke.yaml", [
+        "time_budget_s=0", "weight_average=0.9", "phases=[{algo: bc, updates: 6}]", "eval_every=100",
+        "checkpoint_every=6", "eval_splits=[val_seen]"])
+    run = tmp_path / "avg"
+    train(config, run, quiet=True)
+    saved = load_file(str(run / "policy" / "weights.safetensors"))
+    ckpt = torch.load(run / "checkpoints" / "step-6" / "optimizer.pt", weights_only=True)["average"]
+    raw = load_file(str(run / "checkpoints" / "step-6" / "weights.safetensors"))
+    assert saved.keys() == ckpt.keys() and all(torch.equal(saved[k], ckpt[k]) for k in saved)
+    assert any(not torch.equal(saved[k], raw[k]) for k in saved)
 
 
 def test_cosine_learning_rate_schedule_runs_from_the_phases_rate_to_zero():
