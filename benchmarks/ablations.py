@@ -197,18 +197,22 @@ def resolved_config(v: Variant, seed: int, quick: bool):
 def config_key(config) -> str:
     """What the result depends on: the resolved config without its name (variants with the same config share
     a result) and its torch thread count (the update counts are fixed, so threads change the speed only).
-    A phase's options at their defaults are left out, so a phase option added later (defaulting to the old
-    behaviour) keeps the results cached before it: a cached result is matched by the key of the config it
-    stored (:func:`find_cached`)."""
+    Options at their defaults (the config's and each phase's) are left out, so an option added later
+    (defaulting to the old behaviour) keeps the results cached before it: a cached result is matched by the
+    key of the config it stored (:func:`find_cached`)."""
     return _key_of(config.to_dict())
 
 
 def _key_of(d: dict) -> str:
     import dataclasses
 
-    from learner.config import Phase
+    from learner.config import Phase, TrainConfig
 
-    d = {k: v for k, v in d.items() if k not in ("name", "torch_threads")}
+    def default(f):
+        return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+
+    top = {f.name: default(f) for f in dataclasses.fields(TrainConfig)}
+    d = {k: v for k, v in d.items() if k not in ("name", "torch_threads") and not (k in top and v == top[k])}
     defaults = {f.name: f.default for f in dataclasses.fields(Phase) if f.default is not dataclasses.MISSING}
     d["phases"] = [{k: v for k, v in p.items() if k not in defaults or v != defaults[k]} for p in d.get("phases", [])]
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
