@@ -68,8 +68,10 @@ FULL_BASES = {
     # is shown wrong turns and how the teacher gets back from them), then REINFORCE at lr 1e-4 so the reward
     # matters (Table 3), with fixed update counts instead of a time budget. Until the eleventh session the
     # BC phase was clean (beta0 1: gold paths only) with 1,000 REINFORCE updates; docs/RESULTS.md keeps those
-    # tables as the "clean-BC protocol"
+    # tables as the "clean-BC protocol". lr 1e-3 and no weight average, as the quickstart had when these
+    # tables were started (the twelfth session's quickstart uses lr 2e-3 with weight_average 0.998)
     "tree": ("configs/quickstart.yaml", ["time_budget_s=0", "eval_every=200", "checkpoint_every=100000",
+                                         "lr=0.001", "weight_average=0.0",
                                          "phases=[{algo: bc, updates: 1200, beta0: 0.6}, "
                                          "{algo: reinforce, updates: 400, lr: 0.0001}]"]),
     # AST/AVAST: BC (Table 1); Table 2 variants replace the phases with BC then RL (same for all four rows)

@@ -1,9 +1,10 @@
 # The README's main job: a Tree-Transformer on the synthetic world in the tree action space, trained by
 # behaviour cloning on noise-injected demonstrations for the whole time budget (beta0 0.6: two in five of the
 # teacher's moves replaced by a random other move, every step labelled by the teacher, so the policy is shown how
-# to get back; DART). Tenth session, one thread beside another run: val_unseen SR 0.504 for this config, against
-# 0.442 at beta0 0.8 and 0.398 at 0.4, and 0.492 with REINFORCE after 1,200 BC updates. End to end on the idle
-# 2-core machine: 2,309 updates, val_seen 0.531 / val_unseen 0.467 (docs/RESULTS.md). The world has 64 training houses (the default world's 16 are too few for the policy to
+# to get back; DART). Evaluation, selection and the saved policy use an average of the weights (weight_average
+# 0.998), which allows lr 2e-3: twelfth session, one thread beside another run, val_unseen 0.517 / 0.517 for
+# seeds 0 / 1 against 0.481 / 0.477 for the previous config (lr 1e-3, no average) on the same day
+# (docs/RESULTS.md). The world has 64 training houses (the default world's 16 are too few for the policy to
 # generalise). Object features share the instruction words' embeddings.
 name: quickstart
 data: synthetic
@@ -19,7 +20,8 @@ model_config: {hidden: 64, heads: 4, language_layers: 1, cross_layers: 2, ffn: 1
 feature_dim: 128
 envs: 32
 batch_episodes: 32
-lr: 0.001
+lr: 0.002
+weight_average: 0.998
 phases:
   - {algo: bc, updates: 10000, beta0: 0.6}  # the 780 s budget ends it (about 2,300 updates on 2 idle cores)
 eval_every: 400
