@@ -5,7 +5,8 @@
 # 0.998), which allows lr 2e-3: twelfth session, one thread beside another run, val_unseen 0.517 / 0.517 for
 # seeds 0 / 1 against 0.481 / 0.477 for the previous config (lr 1e-3, no average) on the same day; end to end
 # on the idle 2-core machine, 2,212 updates: val_seen 0.568 / val_unseen 0.560 (docs/RESULTS.md). The world
-# has 64 training houses (the default world's 16 are too few for the policy to generalise). Object features share the instruction words' embeddings.
+# has 64 training houses (the default world's 16 are too few for the policy to generalise). Object features
+# share the instruction words' embeddings.
 name: quickstart
 data: synthetic
 synthetic_seed: 0
