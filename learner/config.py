@@ -105,6 +105,13 @@ class Phase:
         return float(self.beta0) if self.algo == "bc" else 0.0
 
 
+def check_weight_average(value, what: str = "weight_average") -> float:
+    """A weight-average decay: a number in [0, 1), 0 meaning off; else ValueError naming ``what``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value < 1.0:
+        raise ValueError(f"{what}={value!r} is invalid: expected a decay in [0, 1) (0: off)")
+    return float(value)
+
+
 @dataclass
 class TrainConfig:
     name: str = "run"
@@ -126,7 +133,8 @@ class TrainConfig:
     lr: float = 3e-4
     grad_clip: float = 2.0
     # exponential moving average of the weights for evaluation, selection and the saved policy (0: off; else
-    # its decay, e.g. 0.998: an average over about the last 500 updates); rollouts act with the live weights
+    # its decay d; the learner ramps it up as min(d, (1 + n) / (10 + n)), so over the first few thousand
+    # updates it averages about the last tenth of them); rollouts act with the live weights
     weight_average: float = 0.0
     entropy: float = 0.01
     gamma: float = 0.95
@@ -196,10 +204,7 @@ class TrainConfig:
                 and re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.learner_device)):
             raise ValueError(f"config learner_device={self.learner_device!r} is invalid: expected auto, cpu, cuda "
                              "or cuda:N")
-        if isinstance(self.weight_average, bool) or not isinstance(self.weight_average, (int, float)) \
-                or not 0.0 <= self.weight_average < 1.0:
-            raise ValueError(f"config weight_average={self.weight_average!r} is invalid: expected a decay in [0, 1) "
-                             "(0: off)")
+        check_weight_average(self.weight_average, "config weight_average")
         if not (isinstance(self.lr, (int, float)) and self.lr > 0):
             raise ValueError(f"config lr={self.lr!r} is invalid: expected a positive number")
         self.sac_config  # validates the SAC-discrete options, naming a bad one

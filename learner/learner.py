@@ -20,6 +20,8 @@ from vlndist.env.config import EnvConfig
 from vlndist.models import InputBuilder, Policy
 from vlndist.replay import NO_ORACLE, EpisodeRecord, resimulate
 
+from .config import check_weight_average
+
 ALGOS = ("bc", "dagger", "reinforce", "sac")
 
 
@@ -70,10 +72,7 @@ class Learner:
         alpha = algos.init_log_alpha(self.sac)
         self.log_alpha = torch.nn.Parameter(alpha.detach().to(self.device), requires_grad=alpha.requires_grad)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=lr)
-        if isinstance(weight_average, bool) or not isinstance(weight_average, (int, float)) \
-                or not 0.0 <= weight_average < 1.0:
-            raise ValueError(f"weight_average must be a decay in [0, 1) (0: off), got {weight_average!r}")
-        self.weight_average = float(weight_average)
+        self.weight_average = check_weight_average(weight_average)
         self.average = copy.deepcopy(policy).eval().requires_grad_(False) if weight_average else None
         self.version = 0
         self.updates = 0

@@ -406,7 +406,7 @@ def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None
                 best_sr, best = summary["sr"], learner.eval_weights()
                 learner.eval_policy.save(run / "policy", vocab, {"feature_options": feature_options, "env": config.env,
                                                     "update": step})
-        policy.load_state_dict(best)
+        learner.eval_policy.load_state_dict(best)  # what the evaluators load: the selected weights
         results = {}
         for split in config.eval_splits:
             summary, trajectories = evaluate_split(evaluator(split))

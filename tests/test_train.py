@@ -409,10 +409,10 @@ def test_weight_average_follows_its_recursion_and_is_what_is_evaluated_and_saved
     assert plain.eval_policy is plain.policy and "average" not in plain.state()
     with pytest.raises(ValueError, match="checkpoint has no weight average"):
         other.load_state(plain.state())
-    with pytest.raises(ValueError, match="weight_average must be a decay in"):
+    with pytest.raises(ValueError, match=r"weight_average=1\.0 is invalid: expected a decay in"):
         _learner_on("cpu", default_world, mc, weight_average=1.0)
-    for bad in ("1.0", "-0.1", "true"):
-        with pytest.raises(ValueError, match=f"config weight_average={bad.title() if bad == 'true' else bad} is invalid"):
+    for bad, shown in (("1.0", "1.0"), ("-0.1", "-0.1"), ("true", "True")):
+        with pytest.raises(ValueError, match=f"config weight_average={shown} is invalid"):
             load_config(ROOT / "configs" / "smoke.yaml", [f"weight_average={bad}"])
     # a training selects and saves the average: at the last update (checkpointed there) policy/ holds it
     config = load_config(ROOT / "configs" / "smoke.yaml", [
@@ -425,6 +425,35 @@ def test_weight_average_follows_its_recursion_and_is_what_is_evaluated_and_saved
     raw = load_file(str(run / "checkpoints" / "step-6" / "weights.safetensors"))
     assert saved.keys() == ckpt.keys() and all(torch.equal(saved[k], ckpt[k]) for k in saved)
     assert any(not torch.equal(saved[k], raw[k]) for k in saved)
+
+
+def test_the_final_table_evaluates_the_selected_average_not_the_latest(tmp_path, monkeypatch):
+    """With a weight average, when an earlier evaluation is the best, policy/ holds that evaluation's average
+    and the final evaluation of every split runs with exactly those weights (not the average at the end)."""
+    import torch
+    from safetensors.torch import load_file
+
+    import learner.local as local
+
+    calls = []
+    real = local.evaluate_split
+
+    def fake(worker, limit=0):  # the first selection evaluation scores best, later ones worst
+        calls.append({k: v.clone() for k, v in worker.policy.state_dict().items()})
+        summary, traj = real(worker, limit if limit else 0)
+        return {**summary, "sr": 1.0 if len(calls) == 1 else 0.0}, traj
+
+    monkeypatch.setattr(local, "evaluate_split", fake)
+    config = load_config(ROOT / "configs" / "smoke.yaml", [
+        "time_budget_s=0", "weight_average=0.9", "phases=[{algo: bc, updates: 6}]", "eval_every=2",
+        "eval_limit=8", "eval_splits=[val_seen]"])
+    run = tmp_path / "sel"
+    train(config, run, quiet=True)
+    assert len(calls) == 4  # selections at updates 2, 4, 6, then the final val_seen table
+    saved = load_file(str(run / "policy" / "weights.safetensors"))
+    assert all(torch.equal(saved[k], calls[0][k]) for k in saved)
+    assert all(torch.equal(calls[3][k], calls[0][k]) for k in saved)
+    assert any(not torch.equal(calls[2][k], calls[0][k]) for k in saved)  # the average did move on
 
 
 def test_cosine_learning_rate_schedule_runs_from_the_phases_rate_to_zero():
