@@ -47,8 +47,16 @@ class Language:
     extra: dict = field(default_factory=dict)
 
     def select(self, index) -> "Language":
-        return Language(self.tokens[index], self.mask[index], self.summary[index],
-                        {k: v[index] for k, v in self.extra.items()})
+        """Rows ``index`` (a slice, or a 1-D tensor of row numbers, repeats allowed). A tensor index goes
+        through ``index_select``, whose backward is an ``index_add_``: the learner gathers each instruction
+        once per (episode, step) row, and plain indexing's backward (an accumulating ``index_put_``) cost
+        about 10% of a quickstart BC update on CPU (docs/BENCHMARKS.md)."""
+        if isinstance(index, torch.Tensor):
+            pick = lambda t: t.index_select(0, index)  # noqa: E731
+        else:
+            pick = lambda t: t[index]  # noqa: E731
+        return Language(pick(self.tokens), pick(self.mask), pick(self.summary),
+                        {k: pick(v) for k, v in self.extra.items()})
 
     def repeat_steps(self, t: int) -> "Language":
         """(B, ...) -> (B * t, ...): row b repeated for each of its t steps."""
