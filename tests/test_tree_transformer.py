@@ -3,6 +3,8 @@ save/load, and re-evaluation of stored episodes against acting step by step."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -13,6 +15,7 @@ from vlndist.data.tokenizer import Vocabulary
 from vlndist.env.batch import BatchEnv
 from vlndist.env.config import EnvConfig
 from vlndist.models import InputBuilder, StepInputs, TreeTransformer, TreeTransformerConfig, load_policy, stack_observations
+import vlndist.models.tree_transformer as tt
 from vlndist.models.tree_transformer import tree_attention_mask
 
 D = 16
@@ -285,12 +288,38 @@ def test_angle_features_tiled_and_fourier_are_what_they_say():
         TreeTransformerConfig(angle_features="polar")
 
 
-def test_evaluate_computes_only_the_valid_rows_and_matches_the_padded_forward():
-    """evaluate packs the valid (episode, step) rows: at those rows the logits, values, Q values and every
-    parameter's gradient equal acting on the whole padded (B * T) batch; padding rows are masked zeros."""
+def varied_inputs(seed: int) -> StepInputs:
+    """A decision on a tree of 2-5 nodes with 2-4 candidates, padded to 6 nodes and 5 candidates."""
+    k = 2 + seed % 4
+    cands = [(seed + i) % k for i in range(1 + seed % 3)] + [k - 1]  # the last one is STOP, at the pointer
+    x = make_inputs(parent=PARENT[:k], cand_node=cands, pointer=k - 1, seed=seed, n_pad=6 - k, c_pad=5 - len(cands))
+    return dataclasses.replace(x, history=torch.tensor([[0, k - 1, 0]]),
+                               history_mask=torch.tensor([[True, True, seed % 2 == 0]]))
+
+
+def test_trim_cuts_each_axis_to_the_widest_row_and_drops_nothing_real():
+    x = StepInputs(**{f: torch.cat([getattr(varied_inputs(s), f) for s in (0, 1)])
+                      for f in StepInputs.__dataclass_fields__})  # 2 and 3 nodes, 2 and 3 candidates
+    t = x.trim()
+    assert t.node_mask.shape == (2, 3) and t.tree_parent.shape == (2, 3) and t.node_feat.shape[:2] == (2, 3)
+    assert t.cand_mask.shape == (2, 3) and t.cand_feat.shape[:2] == (2, 3) and t.cand_node.shape == (2, 3)
+    assert t.history_mask.shape == (2, 3) and t.pano.shape == x.pano.shape
+    assert torch.equal(t.node_feat, x.node_feat[:, :3]) and t.node_mask.sum() == x.node_mask.sum()
+    assert t.cand_mask.sum() == x.cand_mask.sum()
+    one = x.select(torch.tensor([0])).trim()
+    assert one.node_mask.shape == (1, 2) and one.cand_mask.shape == (1, 2) and one.history_mask.shape == (1, 3)
+    assert x.select(torch.tensor([1])).trim().history_mask.shape == (1, 2)
+
+
+@pytest.mark.parametrize("groups", [1, 3])
+def test_evaluate_computes_only_the_valid_rows_and_matches_the_padded_forward(monkeypatch, groups):
+    """evaluate packs the valid (episode, step) rows, in size groups each trimmed to its widest row: at
+    those rows the logits, values, Q values and every parameter's gradient equal acting on the whole padded
+    (B * T) batch; padding rows are masked zeros."""
+    monkeypatch.setattr(tt, "EVAL_GROUPS", groups)
     m = model()
     B, T = 3, 4
-    steps = [make_inputs(seed=s) for s in range(B * T)]
+    steps = [varied_inputs(seed=s) for s in range(B * T)]
     x = StepInputs(**{f: torch.cat([getattr(s, f) for s in steps]).reshape((B, T) + getattr(steps[0], f).shape[1:])
                       for f in StepInputs.__dataclass_fields__})
     valid = torch.tensor([[True, True, True, False], [True, False, False, False], [True, True, True, True]])

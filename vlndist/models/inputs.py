@@ -71,6 +71,23 @@ class StepInputs:
     def select(self, index) -> "StepInputs":
         return self.map(lambda t: t[index])
 
+    NODE_FIELDS = ("node_feat", "node_angle", "tree_parent", "tree_depth", "node_mask")
+    CAND_FIELDS = ("cand_feat", "cand_angle", "cand_mask", "stop_mask", "cand_node")
+    HISTORY_FIELDS = ("history", "history_mask")
+
+    def trim(self) -> "StepInputs":
+        """The same rows, with the tree-node, candidate and history axes cut to the widest row's real entries
+        (padding is at the end of each axis; nothing real is dropped). Rows of one size group re-evaluated
+        together then cost what their own sizes cost, not the batch's widest row's."""
+        keep = {}
+        for names, mask in ((self.NODE_FIELDS, self.node_mask), (self.CAND_FIELDS, self.cand_mask),
+                            (self.HISTORY_FIELDS, self.history_mask)):
+            real = mask.any(dim=0).nonzero()
+            width = int(real[-1]) + 1 if real.numel() else 1
+            keep.update({name: width for name in names})
+        return StepInputs(**{f.name: getattr(self, f.name)[:, : keep[f.name]] if f.name in keep
+                             else getattr(self, f.name) for f in fields(self)})
+
     def to(self, device) -> "StepInputs":
         return self.map(lambda t: t.to(device))
 

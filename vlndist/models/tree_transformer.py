@@ -132,6 +132,10 @@ def tree_attention_mask(parent: torch.Tensor, node_mask: torch.Tensor, cand_node
 # scaled_dot_product_attention pays a fixed cost per (row, head) that dominates such short contexts (23 tree
 # tokens: 2x slower than the plain matmuls at B = 64; docs/BENCHMARKS.md); longer ones use the fused kernel
 SHORT_CONTEXT = 32
+# the learner re-evaluates a batch's rows in this many groups of similar size (TreeTransformer.evaluate): three
+# groups took a quickstart BC update from 0.442 to 0.355 s at one thread and from 0.284 to 0.263 s at two
+# (benchmarks/learner_speed.py; docs/BENCHMARKS.md)
+EVAL_GROUPS = 3
 
 
 def additive_mask(allowed: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -352,21 +356,33 @@ class TreeTransformer(Policy):
         return StepOutput(logits, value, q1, q2, None, {})
 
     def evaluate(self, language: Language, inputs: StepInputs, valid: torch.Tensor) -> StepOutput:
-        """Stateless given the tree: every valid step of every episode in one batched forward. Only the valid
-        (episode, step) rows are computed (a batch is padded to its longest episode; a third to half of its
-        rows are valid under sampling); padding rows get zero scores at the candidates of their inputs
-        (masked entries -inf, as everywhere), zero values and Q, and no gradient."""
+        """Stateless given the tree: every valid step of every episode, batched. Only the valid (episode, step)
+        rows are computed (a batch is padded to its longest episode; a third to half of its rows are valid
+        under sampling), and they are computed in ``EVAL_GROUPS`` groups of similar size, each trimmed to its
+        own widest tree and candidate set (:meth:`StepInputs.trim`): early steps have small trees, and a
+        forward's cost is about proportional to its padded tokens. Padding rows get zero scores at the
+        candidates of their inputs (masked entries -inf, as everywhere), zero values and Q, and no gradient."""
         B, T = inputs.lead
         flat = inputs.flatten()
         rows = valid.reshape(-1).nonzero().squeeze(1)
         if rows.numel() == 0:
             rows = rows.new_zeros(1)  # keep the graph (and the parameters' gradients) well-defined
-        out = self.act(language.select(torch.div(rows, T, rounding_mode="floor")), None, flat.select(rows))
         mask = flat.cand_mask
+        C = mask.shape[1]
+        size = flat.node_mask[rows].sum(1) + flat.cand_mask[rows].sum(1) + flat.history_mask[rows].sum(1)
+        order = rows[torch.argsort(size, stable=True)]
+        parts = []
+        for group in torch.tensor_split(order, min(EVAL_GROUPS, len(order))):
+            out = self.act(language.select(torch.div(group, T, rounding_mode="floor")), None,
+                           flat.select(group).trim())
+            pad = C - out.logits.shape[1]
+            parts.append((F.pad(out.logits, (0, pad), value=float("-inf")), out.value,
+                          F.pad(out.q1, (0, pad)), F.pad(out.q2, (0, pad))))
+        logits, value, q1, q2 = (torch.cat(t) for t in zip(*parts))
 
         def full(t: torch.Tensor, fill: torch.Tensor) -> torch.Tensor:
-            return fill.index_copy(0, rows, t).reshape((B, T) + tuple(t.shape[1:]))
+            return fill.index_copy(0, order, t).reshape((B, T) + tuple(t.shape[1:]))
 
-        zeros = out.q1.new_zeros(mask.shape)
-        return StepOutput(full(out.logits, masked_logits(zeros, mask)), full(out.value, out.value.new_zeros(B * T)),
-                          full(out.q1, zeros), full(out.q2, zeros), None, {})
+        zeros = q1.new_zeros(mask.shape)
+        return StepOutput(full(logits, masked_logits(zeros, mask)), full(value, value.new_zeros(B * T)),
+                          full(q1, zeros), full(q2, zeros), None, {})
