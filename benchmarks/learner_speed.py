@@ -1,18 +1,20 @@
 """Seconds per learner update (BC and REINFORCE) of a training config, with the Tree-Transformer's packed
-re-evaluation beside the padded one it replaced, measured side by side in one run.
+re-evaluation in size groups beside the same in one group and beside the padded one, side by side in one run.
 
     python benchmarks/learner_speed.py [--config configs/r2r_tree_reinforce.yaml] [--threads 1] [--updates 8]
                                        [--set key=value ...]
 
 The learner re-evaluates a batch of stored episodes in one forward. A batch is padded to its longest
 episode; the packed forward (``TreeTransformer.evaluate``) computes only the valid (episode, step) rows and
-draws feature dropout only for non-zero features, the padded one (the previous version, reproduced here)
-computed every row of the (B, T) batch and ran ``F.dropout`` on the whole feature tensors. For each
-algorithm the same episodes (teacher episodes for BC, episodes sampled from the initial policy for
-REINFORCE) are updated on with the two forwards in alternation; printed: the median seconds per update of
-each, their ratio, the share of valid rows, and the rollout's seconds per batch for scale. The default
-config is the R2R one (it needs the R2R data: ``VLNDIST_R2R_DIR`` or ``../shared/data/r2r``); ``--config
-configs/quickstart.yaml`` runs it on the synthetic world.
+draws feature dropout only for non-zero features, the padded one (the sixth session's predecessor,
+reproduced here) computed every row of the (B, T) batch and ran ``F.dropout`` on the whole feature tensors.
+Since the thirteenth session the packed forward also sorts its rows by size into ``EVAL_GROUPS`` groups, each
+trimmed to its own widest tree, candidate set and history (``StepInputs.trim``); "one group" is the packed
+forward without that. For each algorithm the same episodes (the config's BC demonstrations, noise included,
+for BC; episodes sampled from the initial policy for REINFORCE) are updated on with the three forwards in
+turn; printed: the median seconds per update of each, their ratios, the share of valid rows, and the
+rollout's seconds per batch for scale. The default config is the R2R one (it needs the R2R data:
+``VLNDIST_R2R_DIR`` or ``../shared/data/r2r``); ``--config configs/quickstart.yaml`` runs it on the synthetic world.
 """
 
 from __future__ import annotations
@@ -58,6 +60,16 @@ def padded(policy):
         tt.feature_dropout = packed_dropout
 
 
+@contextmanager
+def groups(n: int):
+    saved = tt.EVAL_GROUPS
+    tt.EVAL_GROUPS = n
+    try:
+        yield
+    finally:
+        tt.EVAL_GROUPS = saved
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(ROOT / "configs" / "r2r_tree_reinforce.yaml"))
@@ -65,10 +77,11 @@ def main() -> None:
     ap.add_argument("--updates", type=int, default=8, help="timed updates per algorithm and forward")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    config = load_config(args.config, args.overrides)
+    # the run's set-up sets the config's torch_threads, so the thread count goes through the config
+    config = load_config(args.config, args.overrides + [f"torch_threads={args.threads}"])
     if config.model != "tree_transformer":
         sys.exit(f"learner_speed: the config's model is {config.model}; this compares Tree-Transformer forwards")
+    bc_beta = next((p.beta0 for p in config.phases if p.algo == "bc"), 1.0)  # the config's demonstration noise
     with tempfile.TemporaryDirectory() as tmp:
         setup = prepare_run(config, Path(tmp) / "run")
         worker = RolloutWorker(setup.data_dir, config.train_split, config.envs,
@@ -76,29 +89,31 @@ def main() -> None:
                                setup.vocab, setup.feature_options, seed=config.seed)
         worker.set_weights(setup.learner.weights(), setup.learner.version)
         print(f"config {Path(args.config).name}: {config.model}, {setup.env_config.action_space} space, "
-              f"{config.batch_episodes} episodes per update, {args.threads} thread(s)")
-        print("| algorithm | rollout s/batch | valid rows | padded s/update | packed s/update | speed-up |")
-        print("|---|---|---|---|---|---|")
+              f"{config.batch_episodes} episodes per update, {torch.get_num_threads()} thread(s), "
+              f"BC demonstrations at beta {bc_beta}")
+        kinds = {"padded": lambda: padded(setup.policy), "packed, one group": lambda: groups(1),
+                 f"packed, {tt.EVAL_GROUPS} size groups": lambda: groups(tt.EVAL_GROUPS)}
+        print("| algorithm | rollout s/batch | valid rows | " + " | ".join(f"{k} s/update" for k in kinds)
+              + " | packed vs padded | groups vs one group |")
+        print("|---" * (len(kinds) + 5) + "|")
         for algo in ("bc", "reinforce"):
             t = time.perf_counter()
-            records = [e.record for e in worker.run(config.batch_episodes, MODE[algo])[: config.batch_episodes]]
+            beta = bc_beta if algo == "bc" else 1.0
+            records = [e.record for e in worker.run(config.batch_episodes, MODE[algo], beta=beta)[: config.batch_episodes]]
             roll = time.perf_counter() - t
             steps = [r.steps for r in records]
             share = sum(steps) / (len(steps) * max(steps))
             setup.learner.set_lr(1e-5)  # small steps: the policy (and so the cost) stays what it was
-            times = {"padded": [], "packed": []}
+            times = {k: [] for k in kinds}
             for i in range(args.updates + 1):
-                for kind in ("padded", "packed"):
+                for kind, context in kinds.items():
                     t = time.perf_counter()
-                    if kind == "padded":
-                        with padded(setup.policy):
-                            setup.learner.update(records, algo)
-                    else:
+                    with context():
                         setup.learner.update(records, algo)
                     if i:  # the first round warms up
                         times[kind].append(time.perf_counter() - t)
-            a, b = statistics.median(times["padded"]), statistics.median(times["packed"])
-            print(f"| {algo} | {roll:.3f} | {share:.0%} | {a:.3f} | {b:.3f} | {a / b:.2f}x |")
+            a, b, c = (statistics.median(v) for v in times.values())
+            print(f"| {algo} | {roll:.3f} | {share:.0%} | {a:.3f} | {b:.3f} | {c:.3f} | {a / b:.2f}x | {b / c:.2f}x |")
 
 
 if __name__ == "__main__":
