@@ -4,7 +4,8 @@
 # to get back; DART). Evaluation, selection and the saved policy use an average of the weights (weight_average
 # 0.998), which allows lr 2e-3: twelfth session, one thread beside another run, val_unseen 0.517 / 0.517 for
 # seeds 0 / 1 against 0.481 / 0.477 for the previous config (lr 1e-3, no average) on the same day; end to end
-# on the idle 2-core machine, 2,212 updates: val_seen 0.568 / val_unseen 0.560 (docs/RESULTS.md). The world
+# on the idle 2-core machine, thirteenth session, 2,602 updates: val_seen 0.589 / val_unseen 0.550 (twelfth:
+# 2,212 updates, 0.568 / 0.560; docs/RESULTS.md). The world
 # has 64 training houses (the default world's 16 are too few for the policy to generalise). Object features
 # share the instruction words' embeddings.
 name: quickstart
@@ -24,7 +25,7 @@ batch_episodes: 32
 lr: 0.002
 weight_average: 0.998
 phases:
-  - {algo: bc, updates: 10000, beta0: 0.6}  # the 780 s budget ends it (about 2,200 updates on 2 idle cores)
+  - {algo: bc, updates: 10000, beta0: 0.6}  # the 780 s budget ends it (about 2,600 updates on 2 idle cores)
 eval_every: 400
 eval_limit: 192
 checkpoint_every: 500
