@@ -133,8 +133,8 @@ def tree_attention_mask(parent: torch.Tensor, node_mask: torch.Tensor, cand_node
 # tokens: 2x slower than the plain matmuls at B = 64; docs/BENCHMARKS.md); longer ones use the fused kernel
 SHORT_CONTEXT = 32
 # the learner re-evaluates a batch's rows in this many groups of similar size (TreeTransformer.evaluate): three
-# groups took a quickstart BC update from 0.442 to 0.355 s at one thread and from 0.284 to 0.263 s at two
-# (benchmarks/learner_speed.py; docs/BENCHMARKS.md)
+# groups took a quickstart BC update from 0.416 to 0.345 s at one thread and from 0.268 to 0.235 s at two
+# (benchmarks/learner_speed.py --config configs/quickstart.yaml; docs/BENCHMARKS.md)
 EVAL_GROUPS = 3
 
 
