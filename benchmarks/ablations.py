@@ -64,14 +64,15 @@ class Variant:
 
 # --- base configs: one per table family; every variant of a family shares phases, updates, lr, sizes -------
 FULL_BASES = {
-    # the quickstart job (behaviour cloning on noise-injected demonstrations, beta0 0.6, so every variant
-    # is shown wrong turns and how the teacher gets back from them), then REINFORCE at lr 1e-4 so the reward
-    # matters (Table 3), with fixed update counts instead of a time budget. Until the eleventh session the
-    # BC phase was clean (beta0 1: gold paths only) with 1,000 REINFORCE updates; docs/RESULTS.md keeps those
-    # tables as the "clean-BC protocol". lr 1e-3 and no weight average, as the quickstart had when these
-    # tables were started (the twelfth session's quickstart uses lr 2e-3 with weight_average 0.998)
+    # the quickstart job's recipe (behaviour cloning on noise-injected demonstrations, beta0 0.6, so every
+    # variant is shown wrong turns and how the teacher gets back from them; lr 2e-3 with evaluation, selection
+    # and the saved policy on an average of the weights, weight_average 0.998), then REINFORCE at lr 1e-4 so
+    # the reward matters (Table 3), with fixed update counts instead of a time budget. docs/RESULTS.md keeps
+    # the earlier protocols' tables: the "clean-BC protocol" (beta0 1, gold paths only, then 1,000 REINFORCE
+    # updates; sixth to ninth sessions) and the "lr 1e-3 protocol" (this one at lr 1e-3 with no weight
+    # average; eleventh and twelfth sessions)
     "tree": ("configs/quickstart.yaml", ["time_budget_s=0", "eval_every=200", "checkpoint_every=100000",
-                                         "lr=0.001", "weight_average=0.0",
+                                         "lr=0.002", "weight_average=0.998",
                                          "phases=[{algo: bc, updates: 1200, beta0: 0.6}, "
                                          "{algo: reinforce, updates: 400, lr: 0.0001}]"]),
     # AST/AVAST: BC (Table 1); Table 2 variants replace the phases with BC then RL (same for all four rows)
