@@ -235,6 +235,16 @@ def test_forced_errors(comb, back):
     assert env.ptr[0] == (0 if back else 1)
 
 
+def test_forced_heading_start_restores_only_the_heading(comb):
+    rev = make(comb, action_space="panoramic", forced_errors=1)
+    start = make(comb, action_space="panoramic", forced_errors=1, forced_heading="start")
+    assert rev.heading[0] != pytest.approx(rev.ep_heading[rev.ep[0]])  # the walk back faces away from the detour
+    assert start.heading[0] == pytest.approx(start.ep_heading[start.ep[0]])
+    assert rev.cur[0] == start.cur[0] and rev.tl[0] == pytest.approx(start.tl[0]) and rev.steps[0] == start.steps[0] == 0
+    with pytest.raises(ValueError, match="forced_heading"):
+        make(comb, action_space="panoramic", forced_errors=1, forced_heading="back")
+
+
 def test_bad_actions_are_named(comb):
     env = make(comb, action_space="panoramic")
     with pytest.raises(ValueError, match="outside 0..13"):

@@ -336,6 +336,8 @@ class BatchEnv:
         if self.config.forced_return:
             for mv, back in reversed(walked):
                 self._advance(mv, back)
+            if self.config.forced_heading == "start":
+                self.heading[b] = self.ep_heading[self.ep[b]]
 
     # --- stepping -------------------------------------------------------------------------------------
     def step(self, actions, noop: np.ndarray | None = None) -> tuple[dict, np.ndarray, np.ndarray, "Finished"]:

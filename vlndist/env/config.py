@@ -18,6 +18,9 @@ class EnvConfig:
     ``reward``: ``tree_ndtw``, ``distance``, ``ndtw`` or ``combined``;
     ``max_steps``: the decision budget; ``max_candidates``: padding (None: 32 tree, 14 panoramic);
     ``forced_errors`` / ``forced_return``: the tree paper's forced error-and-correction protocol;
+    ``forced_heading``: the agent's heading after the forced return: ``reverse`` (as the walk back leaves it,
+    facing away from the detour: the protocol) or ``start`` (the episode's start heading again: a diagnostic
+    that separates what the detour's history does from what the turned-round heading does);
     ``shuffle``: episode order; ``seed``: episode order and forced-error choices;
     ``full_metrics``: also CLS and the analyses at episode end (slower; the fast path has the rest)."""
 
@@ -29,6 +32,7 @@ class EnvConfig:
     max_candidates: int | None = None
     forced_errors: int = 0
     forced_return: bool = True
+    forced_heading: str = "reverse"
     shuffle: bool = False
     seed: int = 0
     full_metrics: bool = False
@@ -52,6 +56,8 @@ class EnvConfig:
             bad("max_candidates", "an int >= 2 or None")
         if not isinstance(self.forced_errors, int) or self.forced_errors < 0:
             bad("forced_errors", "an int >= 0")
+        if self.forced_heading not in ("reverse", "start"):
+            bad("forced_heading", "reverse or start")
 
     @property
     def candidates(self) -> int:
