@@ -28,6 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ks", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
+    if args.ks[0] != 0 or min(args.ks) < 0:
+        p.error("--ks must start with 0 (the drop is measured from it) and hold no negative k")
     import torch
 
     from learner.config import load_config
@@ -44,8 +46,10 @@ def main(argv: list[str] | None = None) -> int:
             if not (results / v / f"seed-{s}.json").exists():
                 continue
             ev = PolicyEvaluator(run / "policy", resolve_data(load_config(run / "config.yaml", [])))
+            clean = ev.run("val_unseen", 0).summary["sr"]  # k = 0: no return, so no heading to choose
             for heading in ("reverse", "start"):
-                sr = [ev.run("val_unseen", 0, forced_errors=k, forced_heading=heading).summary["sr"] for k in args.ks]
+                sr = [clean if k == 0 else ev.run("val_unseen", 0, forced_errors=k, forced_heading=heading).summary["sr"]
+                      for k in args.ks]
                 print(f"| {v} | {s} | {heading} | " + " | ".join(f"{x:.3f}" for x in sr)
                       + f" | {sr[0] - sr[-1]:.3f} |", flush=True)
     return 0

@@ -243,6 +243,8 @@ def test_forced_heading_start_restores_only_the_heading(comb):
     assert rev.cur[0] == start.cur[0] and rev.tl[0] == pytest.approx(start.tl[0]) and rev.steps[0] == start.steps[0] == 0
     with pytest.raises(ValueError, match="forced_heading"):
         make(comb, action_space="panoramic", forced_errors=1, forced_heading="back")
+    with pytest.raises(ValueError, match="forced_heading"):
+        make(comb, action_space="panoramic", forced_errors=1, forced_return=False, forced_heading="start")
 
 
 def test_bad_actions_are_named(comb):

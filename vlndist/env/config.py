@@ -58,6 +58,8 @@ class EnvConfig:
             bad("forced_errors", "an int >= 0")
         if self.forced_heading not in ("reverse", "start"):
             bad("forced_heading", "reverse or start")
+        if self.forced_heading == "start" and not self.forced_return:
+            bad("forced_heading", "reverse when forced_return is False (start sets the heading after the return)")
 
     @property
     def candidates(self) -> int:
