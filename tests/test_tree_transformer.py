@@ -27,6 +27,10 @@ PARENT = [-1, 0, 0, 1, 2]
 CAND_NODE = [3, 4, 0, 3]
 
 
+def unit(angle: torch.Tensor) -> torch.Tensor:
+    return torch.stack([angle.sin(), angle.cos()], dim=-1)
+
+
 def make_inputs(parent=PARENT, cand_node=CAND_NODE, depth=None, pointer=3, seed=0, n_pad=1, c_pad=1) -> StepInputs:
     g = torch.Generator().manual_seed(seed)
     n, c = len(parent), len(cand_node)
@@ -51,7 +55,7 @@ def make_inputs(parent=PARENT, cand_node=CAND_NODE, depth=None, pointer=3, seed=
     return StepInputs(
         pano=rnd(1, 36, D), view_angle=rnd(1, 36, 4), cand_feat=rnd(1, C, D), cand_angle=rnd(1, C, 4),
         cand_mask=cmask, stop_mask=stop, cand_node=cn, node_feat=rnd(1, N, D), node_angle=rnd(1, N, 4),
-        tree_parent=par, tree_depth=dep, node_mask=nmask, pointer=torch.tensor([pointer]),
+        node_heading=unit(rnd(1, N)), tree_parent=par, tree_depth=dep, node_mask=nmask, pointer=torch.tensor([pointer]),
         pose=rnd(1, 4), key=torch.zeros((1, 2), dtype=torch.long),
         history=torch.tensor([[0, 1, 3]]), history_mask=torch.ones((1, 3), dtype=torch.bool),
     )
@@ -117,7 +121,7 @@ def test_swapping_sibling_branches_permutes_the_outputs():
     perm = [0, 2, 1, 4, 3, 5]
     inv = [perm.index(i) for i in range(6)]
     y = make_inputs(parent=[-1, 0, 0, 1, 2], cand_node=[inv[3], inv[4], 0, inv[3]], pointer=inv[3])
-    for name in ("node_feat", "node_angle"):
+    for name in ("node_feat", "node_angle", "node_heading"):
         getattr(y, name)[0] = getattr(x, name)[0, perm]
     for name in ("pano", "view_angle", "cand_feat", "cand_angle", "pose"):
         setattr(y, name, getattr(x, name))
@@ -155,7 +159,7 @@ def test_each_flag_changes_exactly_what_it_names():
 
 
 @pytest.mark.parametrize("kw", [{}, {"depth_embedding": False, "tree_attention": False}, {"history": "sequence"},
-                                {"angle_features": "fourier"}])
+                                {"angle_features": "fourier"}, {"angle_frame": "node"}])
 def test_every_parameter_gets_a_gradient(kw):
     m = model(**kw).train()
     x = make_inputs()
@@ -178,7 +182,7 @@ def test_save_then_load_gives_identical_outputs(tmp_path):
     assert vocab2.itos == vocab.itos and meta["model"] == "tree_transformer"
 
 
-@pytest.mark.parametrize("kw", [{}, {"history": "sequence"}, {"angle_features": "fourier"}])
+@pytest.mark.parametrize("kw", [{}, {"history": "sequence"}, {"angle_features": "fourier"}, {"angle_frame": "node"}])
 @pytest.mark.parametrize("space", ["tree", "panoramic"])
 def test_reevaluating_stored_episodes_matches_acting(default_world, space, kw):
     data = DataDir(default_world[0])
@@ -410,3 +414,54 @@ def test_acting_under_no_grad_with_a_cache_made_in_inference_mode():
     with torch.no_grad():
         got = m.act(lang, None, x).logits
     assert torch.equal(got, want)
+
+
+def test_angle_frame_node_turns_angles_to_the_arrival_heading_and_changes_nothing_else():
+    """``angle_frame="node"``: the candidates' and the panorama's headings are read relative to the heading the
+    agent arrived at their node with. Facing that way (``node_heading`` = (0, 1) everywhere) it is the
+    agent frame exactly; any other arrival heading changes the scores."""
+    x = make_inputs()
+    facing = dataclasses.replace(x, node_heading=unit(torch.zeros(x.node_heading.shape[:-1])))
+    agent, node = model(), model(angle_frame="node")
+    assert set(dict(agent.named_parameters())) == set(dict(node.named_parameters()))  # no new weights
+    lang = language(agent)
+    with torch.no_grad():
+        assert torch.allclose(agent.act(lang, None, x).logits, node.act(lang, None, facing).logits, atol=1e-6)
+        assert torch.equal(agent.act(lang, None, x).logits, agent.act(lang, None, facing).logits)  # agent: unread
+        assert not torch.allclose(node.act(lang, None, x).logits, node.act(lang, None, facing).logits, atol=1e-4)
+    with pytest.raises(ValueError, match="angle_frame"):
+        TreeTransformerConfig(angle_frame="world")
+
+
+def test_node_frame_inputs_do_not_depend_on_the_heading_after_a_forced_return(default_world):
+    """After the forced error-and-correction (Fig. 1c) the agent stands on the start facing back along its
+    walk. In the node frame the root's candidates and panorama are read against the start heading, so the
+    first free decision scores the same whether the walk back left the heading reversed or the start heading
+    is restored; in the agent frame it does not. And on teacher walks in the tree space the agent always
+    faces the way it arrived at the pointer, so there the two frames agree for the pointer's own moves."""
+    data = DataDir(default_world[0])
+    vocab = Vocabulary.build(e.instruction for e in data.episodes("train"))
+    features = FeatureStore.open(data.root, "objects")
+    out = {}
+    for heading in ("reverse", "start"):
+        env = BatchEnv(data, "val_unseen", 6, EnvConfig(action_space="tree", forced_errors=2, forced_heading=heading),
+                       vocab=vocab, autoreset=False)
+        build = InputBuilder(env.world, features)
+        obs = env.reset(seed=0)
+        tokens = torch.from_numpy(obs["instruction"]).long()
+        for frame in ("agent", "node"):
+            torch.manual_seed(0)
+            m = TreeTransformer(TreeTransformerConfig(**{**SMALL, "angle_frame": frame}), len(vocab), features.dim).eval()
+            with torch.no_grad():
+                out[heading, frame] = m.act(m.encode_language(tokens, (tokens != 0).sum(1)), None, build(obs)).logits
+    assert (obs["tree_size"] == 3).all() and (obs["pointer"] == 0).all()  # two detour nodes, back on the root
+    assert torch.allclose(out["reverse", "node"], out["start", "node"], atol=1e-5)
+    assert not torch.allclose(out["reverse", "agent"], out["start", "agent"], atol=1e-3)
+    env = BatchEnv(data, "val_unseen", 6, EnvConfig(action_space="tree"), vocab=vocab, autoreset=False)
+    build = InputBuilder(env.world, features)
+    obs = env.reset(seed=0)
+    for _ in range(3):
+        x = build(obs)
+        at = x.node_heading[torch.arange(6), x.pointer]
+        assert torch.allclose(at, torch.tensor([0.0, 1.0]).expand(6, 2), atol=1e-5)
+        obs, _, done, _ = env.step(env.teacher_actions())

@@ -33,7 +33,9 @@ class StepInputs:
     ``cand_node`` (*, C) the tree node each candidate leaves from (STOP: the pointer; pads: 0);
     ``node_feat`` (*, N, D) the mean panorama of each tree node's viewpoint; ``node_angle`` (*, N, 4) the
     turn of the move into each node (its heading relative to the move into the parent, or to the start
-    heading), and its elevation; ``tree_parent`` / ``tree_depth`` (*, N); ``node_mask`` (*, N) nodes that exist;
+    heading), and its elevation; ``node_heading`` (*, N, 2) sin/cos of the heading each node was arrived at (the
+    move into it; the root: the start heading) relative to the agent's current heading, the frame of
+    ``angle_frame="node"`` models; ``tree_parent`` / ``tree_depth`` (*, N); ``node_mask`` (*, N) nodes that exist;
     ``pointer`` (*,); ``pose`` (*, 4) the agent's absolute heading / elevation (sin, cos); ``key`` (*, 2)
     (episode, step) for models that draw noise; ``history`` (*, H) the tree node stood on at each time
     step so far, in time order (backtracks included), with ``history_mask`` (*, H)."""
@@ -47,6 +49,7 @@ class StepInputs:
     cand_node: torch.Tensor
     node_feat: torch.Tensor
     node_angle: torch.Tensor
+    node_heading: torch.Tensor
     tree_parent: torch.Tensor
     tree_depth: torch.Tensor
     node_mask: torch.Tensor
@@ -71,7 +74,7 @@ class StepInputs:
     def select(self, index) -> "StepInputs":
         return self.map(lambda t: t[index])
 
-    NODE_FIELDS = ("node_feat", "node_angle", "tree_parent", "tree_depth", "node_mask")
+    NODE_FIELDS = ("node_feat", "node_angle", "node_heading", "tree_parent", "tree_depth", "node_mask")
     CAND_FIELDS = ("cand_feat", "cand_angle", "cand_mask", "stop_mask", "cand_node")
     HISTORY_FIELDS = ("history", "history_mask")
 
@@ -165,6 +168,8 @@ class InputBuilder:
         start = np.asarray(obs["start_heading"], dtype=np.float64)[..., None]
         came = np.where(np.take_along_axis(parent, par, axis=-1) >= 0, np.take_along_axis(move_h, par, axis=-1), start)
         node_angle = np.where((node_mask & (parent >= 0))[..., None], _sincos(move_h - came, move_e), 0.0)
+        arrived = np.where(parent >= 0, move_h, start) - heading[..., None]
+        node_heading = np.where(node_mask[..., None], np.stack([np.sin(arrived), np.cos(arrived)], axis=-1), 0.0)
         pose = _sincos(heading, np.zeros_like(heading))
         key = np.stack([np.asarray(obs["episode"]), np.asarray(obs["steps"])], axis=-1)
         hist = np.asarray(obs["history"])
@@ -177,6 +182,7 @@ class InputBuilder:
             cand_feat=t(cand_feat), cand_angle=t(cand_angle.astype(np.float32)), cand_mask=t(mask),
             stop_mask=t(stop & mask), cand_node=t(cand_node.astype(np.int64)),
             node_feat=t(node_feat.astype(np.float32)), node_angle=t(node_angle.astype(np.float32)),
+            node_heading=t(node_heading.astype(np.float32)),
             tree_parent=t(parent.astype(np.int64)), tree_depth=t(np.asarray(obs["tree_depth"]).astype(np.int64)),
             node_mask=t(node_mask), pointer=t(pointer.astype(np.int64)), pose=t(pose),
             key=t(key.astype(np.int64)), history=t(np.where(hist_mask, hist, 0).astype(np.int64)),

@@ -68,6 +68,12 @@ class TreeTransformerConfig:
     # cos) or "fourier" (sin/cos of k x heading for k = 1..16 and of k x elevation for k = 1..4), which makes
     # the bands instructions name (slight left / left / around) linearly separable from the first layer
     angle_features: str = "tiled"
+    # the frame of the candidates' and the panorama's headings: "agent" (relative to where the agent faces now,
+    # the tree paper's R2R inputs) or "node" (relative to the heading the agent arrived at the candidate's own
+    # node with; at the root, the start heading). They differ for moves x-via-y (the turn at y, as an
+    # instruction names it, instead of the turn from the pointer's heading) and after a walk back, where the
+    # agent stands on a node facing away from the way it first came (the forced error-and-correction of Fig. 1c)
+    angle_frame: str = "agent"
 
     def __post_init__(self):
         for name in ("hidden", "heads", "ffn", "max_depth", "max_positions", "max_words"):
@@ -79,12 +85,22 @@ class TreeTransformerConfig:
             raise ValueError(f"TreeTransformerConfig.history must be 'tree' or 'sequence', got {self.history!r}")
         if self.angle_features not in ("tiled", "fourier"):
             raise ValueError(f"TreeTransformerConfig.angle_features must be 'tiled' or 'fourier', got {self.angle_features!r}")
+        if self.angle_frame not in ("agent", "node"):
+            raise ValueError(f"TreeTransformerConfig.angle_frame must be 'agent' or 'node', got {self.angle_frame!r}")
         if self.language_update not in ("cls", "all"):
             raise ValueError(f"TreeTransformerConfig.language_update must be 'cls' or 'all', got {self.language_update!r}")
         if not 0.0 <= self.feature_dropout < 1.0:
             raise ValueError(f"TreeTransformerConfig.feature_dropout must be in [0, 1), got {self.feature_dropout!r}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"TreeTransformerConfig.dropout must be in [0, 1), got {self.dropout!r}")
+
+
+def _turn(angle: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """(sin h, cos h, sin e, cos e) of headings h relative to the agent -> the same relative to heading ``ref``
+    (sin r, cos r, also relative to the agent; broadcast): h - r by the angle-difference identities."""
+    sh, ch, rest = angle[..., :1], angle[..., 1:2], angle[..., 2:]
+    sr, cr = ref[..., :1], ref[..., 1:]
+    return torch.cat([sh * cr - ch * sr, ch * cr + sh * sr, rest], dim=-1)
 
 
 def ancestor_matrix(parent: torch.Tensor, node_mask: torch.Tensor) -> torch.Tensor:
@@ -287,13 +303,18 @@ class TreeTransformer(Policy):
         B, N = x.tree_parent.shape
         # the current panorama, attention-pooled with the pointer node as query, goes into the pointer node
         fd = lambda f: feature_dropout(f, c.feature_dropout, self.training)  # noqa: E731
-        pano = self._features(fd(x.pano)) + self._angle(x.view_angle)
+        view_angle, cand_angle = x.view_angle, x.cand_angle
+        if c.angle_frame == "node":
+            ref = torch.gather(x.node_heading, 1, x.pointer[:, None, None].expand(-1, 1, 2))
+            view_angle = _turn(view_angle, ref)
+            cand_angle = _turn(cand_angle, torch.gather(x.node_heading, 1, x.cand_node[..., None].expand(-1, -1, 2)))
+        pano = self._features(fd(x.pano)) + self._angle(view_angle)
         nodes = self._features(fd(x.node_feat)) + self._angle(x.node_angle) + self.kind.weight[0]
         cur = F.one_hot(x.pointer, N).to(nodes.dtype)[..., None]
         q = self.pano_query(torch.einsum("bnh,bn->bh", nodes, cur[..., 0]))
         att = torch.softmax(torch.einsum("bh,bvh->bv", q, pano) / pano.shape[-1] ** 0.5, dim=-1)
         nodes = nodes + cur * (torch.einsum("bv,bvh->bh", att, pano)[:, None] + self.kind.weight[2])
-        cand = self._features(fd(x.cand_feat)) + self._angle(x.cand_angle) + self.kind.weight[1]
+        cand = self._features(fd(x.cand_feat)) + self._angle(cand_angle) + self.kind.weight[1]
         cand = torch.where(x.stop_mask[..., None], self.stop.expand_as(cand), cand)
         cand_depth = torch.gather(x.tree_depth, 1, x.cand_node) + 1
         if c.history == "sequence":

@@ -44,7 +44,7 @@ from .schemas import ActRequest, NavigateRequest
 TWO_PI = 2 * math.pi
 # StepInputs fields with a padded dim 1 (candidates, tree nodes, history) and their pad values
 _PAD = {"cand_feat": 0.0, "cand_angle": 0.0, "cand_mask": False, "stop_mask": False, "cand_node": 0,
-        "node_feat": 0.0, "node_angle": 0.0, "tree_parent": -1, "tree_depth": 0, "node_mask": False,
+        "node_feat": 0.0, "node_angle": 0.0, "node_heading": 0.0, "tree_parent": -1, "tree_depth": 0, "node_mask": False,
         "history": 0, "history_mask": False}
 _VIEW = np.arange(36)
 _VIEW_HEADING = (_VIEW % 12) * (np.pi / 6)
@@ -525,6 +525,9 @@ class Engine:
         x = StepInputs(pano=t(pano), view_angle=t(view_angle), cand_feat=t(cand_feat), cand_angle=t(cand_angle),
                        cand_mask=t(np.ones(C, bool), torch.bool), stop_mask=t(stop_mask, torch.bool),
                        cand_node=t(np.full(C, ptr), torch.int64), node_feat=t(nf), node_angle=t(node_angle),
+                       # the robot reports candidates from where it stands, facing its own heading: that is the
+                       # frame of every node (``angle_frame="node"`` reads the agent frame here)
+                       node_heading=t(np.tile([0.0, 1.0], (N, 1))),
                        tree_parent=t([n[1] for n in nodes], torch.int64), tree_depth=t([n[2] for n in nodes], torch.int64),
                        node_mask=t(np.ones(N, bool), torch.bool), pointer=t(ptr, torch.int64),
                        pose=t([math.sin(heading), math.cos(heading), 0.0, 1.0]),
