@@ -433,7 +433,8 @@ def test_angle_frame_node_turns_angles_to_the_arrival_heading_and_changes_nothin
         TreeTransformerConfig(angle_frame="world")
 
 
-def test_node_frame_inputs_do_not_depend_on_the_heading_after_a_forced_return(default_world):
+@pytest.mark.parametrize("space", ["tree", "panoramic"])
+def test_node_frame_inputs_do_not_depend_on_the_heading_after_a_forced_return(default_world, space):
     """After the forced error-and-correction (Fig. 1c) the agent stands on the start facing back along its
     walk. In the node frame the root's candidates and panorama are read against the start heading, so the
     first free decision scores the same whether the walk back left the heading reversed or the start heading
@@ -444,14 +445,16 @@ def test_node_frame_inputs_do_not_depend_on_the_heading_after_a_forced_return(de
     features = FeatureStore.open(data.root, "objects")
     out = {}
     for heading in ("reverse", "start"):
-        env = BatchEnv(data, "val_unseen", 6, EnvConfig(action_space="tree", forced_errors=2, forced_heading=heading),
+        env = BatchEnv(data, "val_unseen", 6, EnvConfig(action_space=space, forced_errors=2, forced_heading=heading),
                        vocab=vocab, autoreset=False)
         build = InputBuilder(env.world, features)
         obs = env.reset(seed=0)
         tokens = torch.from_numpy(obs["instruction"]).long()
         for frame in ("agent", "node"):
             torch.manual_seed(0)
-            m = TreeTransformer(TreeTransformerConfig(**{**SMALL, "angle_frame": frame}), len(vocab), features.dim).eval()
+            history = "tree" if space == "tree" else "sequence"
+            m = TreeTransformer(TreeTransformerConfig(**{**SMALL, "angle_frame": frame, "history": history}), len(vocab),
+                                features.dim).eval()
             with torch.no_grad():
                 out[heading, frame] = m.act(m.encode_language(tokens, (tokens != 0).sum(1)), None, build(obs)).logits
     assert (obs["tree_size"] == 3).all() and (obs["pointer"] == 0).all()  # two detour nodes, back on the root
