@@ -109,6 +109,11 @@ A2_PHASES = {False: "[{algo: bc, updates: 1000}, {algo: %s, updates: 500, lr: 0.
 D7_BC_ONLY = {False: "phases=[{algo: bc, updates: 3600}]", True: "phases=[{algo: bc, updates: 4}]"}
 
 SEQ, PANO, TREE_SPACE = "model_config.history=sequence", "env.action_space=panoramic", "env.action_space=tree"
+# the tree action space reads every candidate's heading at the node it leaves from (the Tree-Transformer's
+# angle_frame "node"): its candidates leave from several nodes, and the turn a move x-via-y takes at y is what
+# an instruction names. The panoramic rows keep R2R's agent-relative headings, which scored 0.06 higher
+# there than the node frame (fifteenth session, docs/RESULTS.md)
+TREE_ACTION = (TREE_SPACE, "model_config.angle_frame=node")
 COMBINED, TNDTW = "env.reward=combined", "env.reward=tree_ndtw"
 
 
@@ -120,26 +125,26 @@ def variants(quick: bool) -> list[Variant]:
         # tree paper Table 2 (top)
         Variant("t2_baseline", "Baseline", "tree", (SEQ, PANO, COMBINED), True, {"sr": 0.59, "ne": 4.43, "tl": 13.97, "spl": 0.53}),
         Variant("t2_tree", "+tree", "tree", (PANO, COMBINED), True, {"sr": 0.61, "ne": 4.07, "tl": 13.02, "spl": 0.54}),
-        Variant("t2_tree_action", "+tree+action", "tree", (TREE_SPACE, COMBINED), False, {"sr": 0.63, "ne": 4.06, "tl": 14.90, "spl": 0.54}),
+        Variant("t2_tree_action", "+tree+action", "tree", (*TREE_ACTION, COMBINED), False, {"sr": 0.63, "ne": 4.06, "tl": 14.90, "spl": 0.54}),
         Variant("t2_tree_reward", "+tree+reward", "tree", (PANO, TNDTW), False, {"sr": 0.62, "ne": 4.00, "tl": 13.06, "spl": 0.56}),
-        Variant("t2_all", "+tree+action+reward", "tree", (TREE_SPACE, TNDTW), True, {"sr": 0.68, "ne": 3.49, "tl": 17.31, "spl": 0.57}),
+        Variant("t2_all", "+tree+action+reward", "tree", (*TREE_ACTION, TNDTW), True, {"sr": 0.68, "ne": 3.49, "tl": 17.31, "spl": 0.57}),
         # tree paper Table 2 (bottom)
-        Variant("t2_no_depth", "w/o depth-embedding", "tree", (TREE_SPACE, TNDTW, "model_config.depth_embedding=false"), False,
+        Variant("t2_no_depth", "w/o depth-embedding", "tree", (*TREE_ACTION, TNDTW, "model_config.depth_embedding=false"), False,
                 {"sr": 0.66, "ne": 3.85, "tl": 17.55, "spl": 0.54}),
-        Variant("t2_no_tree_attention", "w/o tree-based attention", "tree", (TREE_SPACE, TNDTW, "model_config.tree_attention=false"),
+        Variant("t2_no_tree_attention", "w/o tree-based attention", "tree", (*TREE_ACTION, TNDTW, "model_config.tree_attention=false"),
                 False, {"sr": 0.66, "ne": 3.71, "tl": 17.07, "spl": 0.56}),
-        Variant("t2_no_both", "w/o both", "tree", (TREE_SPACE, TNDTW, "model_config.depth_embedding=false",
+        Variant("t2_no_both", "w/o both", "tree", (*TREE_ACTION, TNDTW, "model_config.depth_embedding=false",
                                                   "model_config.tree_attention=false"), False, {"sr": 0.63, "ne": 4.07, "tl": 20.21, "spl": 0.54}),
         # tree paper Table 3 (full model; the Tree-nDTW and combined rows are Table 2's all / +tree+action runs)
-        Variant("t3_tree_ndtw", "Tree-nDTW", "tree", (TREE_SPACE, TNDTW), False, {"sr": 0.68, "tl": 17.31, "backtracks": 0.99}),
-        Variant("t3_ndtw", "nDTW", "tree", (TREE_SPACE, "env.reward=ndtw"), False, {"sr": 0.63, "tl": 15.12, "backtracks": 0.65}),
-        Variant("t3_distance", "Dist-to-goal", "tree", (TREE_SPACE, "env.reward=distance"), False, {"sr": 0.63, "tl": 14.96, "backtracks": 0.52}),
-        Variant("t3_combined", "Both combined", "tree", (TREE_SPACE, COMBINED), False, {"sr": 0.63, "tl": 14.90, "backtracks": 0.54}),
+        Variant("t3_tree_ndtw", "Tree-nDTW", "tree", (*TREE_ACTION, TNDTW), False, {"sr": 0.68, "tl": 17.31, "backtracks": 0.99}),
+        Variant("t3_ndtw", "nDTW", "tree", (*TREE_ACTION, "env.reward=ndtw"), False, {"sr": 0.63, "tl": 15.12, "backtracks": 0.65}),
+        Variant("t3_distance", "Dist-to-goal", "tree", (*TREE_ACTION, "env.reward=distance"), False, {"sr": 0.63, "tl": 14.96, "backtracks": 0.52}),
+        Variant("t3_combined", "Both combined", "tree", (*TREE_ACTION, COMBINED), False, {"sr": 0.63, "tl": 14.90, "backtracks": 0.54}),
         # tree paper Fig. 4 (k = 5 is the full model)
-        Variant("f4_k1", "k=1", "tree", (TREE_SPACE, TNDTW, "env.tree_k=1")),
-        Variant("f4_k3", "k=3", "tree", (TREE_SPACE, TNDTW, "env.tree_k=3")),
-        Variant("f4_k5", "k=5", "tree", (TREE_SPACE, TNDTW, "env.tree_k=5")),
-        Variant("f4_kall", "k=all", "tree", (TREE_SPACE, TNDTW, "env.tree_k=all")),
+        Variant("f4_k1", "k=1", "tree", (*TREE_ACTION, TNDTW, "env.tree_k=1")),
+        Variant("f4_k3", "k=3", "tree", (*TREE_ACTION, TNDTW, "env.tree_k=3")),
+        Variant("f4_k5", "k=5", "tree", (*TREE_ACTION, TNDTW, "env.tree_k=5")),
+        Variant("f4_kall", "k=all", "tree", (*TREE_ACTION, TNDTW, "env.tree_k=all")),
         # AVAST paper Table 1 (BC) and Table 2 (RL fine-tuning after BC)
         Variant("a1_ast_bc", "AST + Seq2Seq (BC)", "avast", ("model_config.tracker=ast",), False, {"ne": 7.54, "sr": 0.291}),
         Variant("a1_avast_bc", "AVAST + Seq2Seq (BC)", "avast", ("model_config.tracker=avast",), False, {"ne": 6.60, "sr": 0.366}),
