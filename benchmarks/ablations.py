@@ -5,7 +5,9 @@
 
 Tables (each variant is a base config plus ``--set`` overrides; within a table every variant has the same
 budget, i.e. the same phases and update counts, and the same hyper-parameters; none is trained with forced
-errors, which are only an evaluation protocol):
+errors, which are only an evaluation protocol). The rows in the tree action space read headings in the
+Tree-Transformer's node frame (``angle_frame=node``: each candidate's turn at the node it leaves from), the
+panoramic rows in the agent frame (R2R's inputs); see ``TREE_ACTION``:
 
 - tree paper Table 2 (top): baseline (the sequential model, ``history=sequence``, in the panoramic space),
   +tree, +tree+action, +tree+reward, +tree+action+reward; the ``combined`` reward wherever the row does not
