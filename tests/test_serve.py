@@ -4,6 +4,7 @@ thread) and Ray Serve with a local Ray started from deploy/serve.yaml (slow)."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import random
 import socket
@@ -23,7 +24,7 @@ import yaml
 from vlndist.data import DataDir
 from vlndist.data.synth import SynthConfig, generate_world
 from vlndist.data.tokenizer import Vocabulary
-from vlndist.models import build_policy
+from vlndist.models import TreeTransformer, build_policy, load_policy
 from vlndist.serve.engine import Decision, Engine
 from vlndist.serve.schemas import NavigateRequest, parse
 from vlndist.serve.state import StateCodec
@@ -234,10 +235,22 @@ def test_act_with_client_features(server):
         assert r.json()["step"] == 1 and len(r.json()["probabilities"]) == 4
 
 
-def test_engine_batched_forward_equals_single_rows(run_dir, world, episode):
+def node_frame_copy(policy_dir: Path, out: Path) -> Path:
+    """The same weights saved as a Tree-Transformer with ``angle_frame="node"`` (it adds no weights)."""
+    policy, vocab, meta = load_policy(policy_dir)
+    node = TreeTransformer(dataclasses.replace(policy.config, angle_frame="node"), len(vocab), policy.feature_dim)
+    node.load_state_dict(policy.state_dict())
+    node.save(out, vocab, {k: v for k, v in meta.items() if k not in ("format", "model", "config", "vocab", "feature_dim")})
+    return out
+
+
+@pytest.mark.parametrize("frame", ["agent", "node"])
+def test_engine_batched_forward_equals_single_rows(run_dir, world, episode, frame, tmp_path):
     """Rows of different shapes (tree vs panoramic: different candidate and tree widths) in one forward give
-    what each gives alone: padding and stacking change nothing."""
-    engine = Engine.load(run_dir / "policy", world)
+    what each gives alone: padding and stacking change nothing, the node frame's ``node_heading`` included."""
+    policy_dir = run_dir / "policy" if frame == "agent" else node_frame_copy(run_dir / "policy", tmp_path / "policy")
+    engine = Engine.load(policy_dir, world)
+    assert engine.policy.config.angle_frame == frame
     rows = []
     for space in ("tree", "panoramic"):
         env = engine.start(episode.scan, episode.start, episode.heading, engine.env_config(space, None))
