@@ -48,6 +48,10 @@ class Phase:
     # temperature wait), so that the actor starts from Q-values of the policy it fine-tunes rather than from Q
     # heads that the earlier imitation phases never trained
     critic_warmup: int = 0
+    # bc / dagger: label smoothing eps of the cross-entropy to the teacher's (the oracle's) labels, spread over
+    # each step's valid candidates only (vlndist/algos/bc.py; Szegedy et al. 2016, "Rethinking the Inception
+    # Architecture", section 7); 0: plain cross-entropy
+    label_smoothing: float = 0.0
 
     def __post_init__(self):
         if self.algo not in ALGOS:
@@ -74,6 +78,12 @@ class Phase:
         if self.critic_warmup and self.algo != "sac":
             raise ValueError(f"phase critic_warmup={self.critic_warmup!r} is invalid for algo={self.algo!r}: only a "
                              "sac phase has critics to warm up")
+        eps = self.label_smoothing
+        if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0 <= eps < 1:
+            raise ValueError(f"phase label_smoothing={eps!r} is invalid: expected a number in [0, 1)")
+        if eps and self.algo not in ("bc", "dagger"):
+            raise ValueError(f"phase label_smoothing={eps!r} is invalid for algo={self.algo!r}: it smooths the "
+                             "imitation labels of bc and dagger")
         if self.il_weight and self.algo not in ("reinforce", "sac"):
             raise ValueError(f"phase il_weight={self.il_weight!r} is invalid for algo={self.algo!r}: the imitation "
                              "term mixes into the RL algorithms (reinforce, sac); bc and dagger are imitation already")
@@ -88,11 +98,12 @@ class Phase:
 
     def learner_options(self, update: int) -> dict:
         """What ``Learner.update`` needs from this phase at its ``update`` (0-based), the same for both drivers:
-        the imitation weight; for sac, ``sync_target`` at the phase's first update (the target critics start as
+        the imitation weight and the label smoothing; for sac, ``sync_target`` at the phase's first update (the target critics start as
         a copy of the policy being fine-tuned, not of whatever they were when the previous phases began) and
         ``critic_only`` during the critic warm-up."""
         sac = self.algo == "sac"
-        return {"il_weight": self.il_weight, "sync_target": sac and update == 0,
+        return {"il_weight": self.il_weight, "label_smoothing": float(self.label_smoothing),
+                "sync_target": sac and update == 0,
                 "critic_only": sac and update < self.critic_warmup}
 
     def rollout_beta(self, update: int) -> float:

@@ -122,7 +122,8 @@ class Learner:
         return torch.from_numpy(out).to(self.device)
 
     def update(self, episodes: list[EpisodeRecord], algo: str, demo: np.ndarray | None = None,
-               il_weight: float = 0.0, sync_target: bool = False, critic_only: bool = False) -> dict:
+               il_weight: float = 0.0, sync_target: bool = False, critic_only: bool = False,
+               label_smoothing: float = 0.0) -> dict:
         """One optimiser step on these episodes with the named algorithm; returns the named losses.
         ``demo`` (bool per episode): expert demonstrations, for SAC-discrete's demonstration term.
         ``il_weight`` (reinforce / sac): adds ``il_weight x`` the cross-entropy to the stored oracle labels
@@ -131,13 +132,16 @@ class Learner:
         imitation starts its TD targets from the policy it fine-tunes); ``critic_only`` steps the twin Q heads
         alone, on the critic and demonstration terms (the shared encoder, the actor and the temperature wait:
         ``Phase.critic_warmup``), so the warm-up leaves the policy's decisions as the earlier phases left them.
-        ``Phase.learner_options`` gives all three."""
+        ``label_smoothing`` (bc / dagger): eps of the smoothed cross-entropy (``BCConfig``).
+        ``Phase.learner_options`` gives all four."""
         if algo not in ALGOS:
             raise ValueError(f"unknown algorithm {algo!r}; expected one of {', '.join(ALGOS)}")
         if il_weight and algo not in ("reinforce", "sac"):  # checked before any work is done
             raise ValueError(f"il_weight={il_weight!r} mixes imitation into reinforce or sac, not {algo!r}")
         if (sync_target or critic_only) and algo != "sac":
             raise ValueError(f"sync_target / critic_only are SAC-discrete's, not {algo!r}'s")
+        if label_smoothing and algo not in ("bc", "dagger"):
+            raise ValueError(f"label_smoothing={label_smoothing!r} smooths bc or dagger labels, not {algo!r}'s")
         if sync_target:
             algos.soft_update(self.target, self.policy, 1.0)
         self.policy.train()
@@ -146,10 +150,11 @@ class Learner:
         mask = x.cand_mask
         if algo == "bc":
             labels = self._pad(episodes, "oracle_actions", T, np.int64)
-            losses = algos.bc_loss(out.logits, mask, labels, valid, algos.BCConfig())
+            losses = algos.bc_loss(out.logits, mask, labels, valid, algos.BCConfig(label_smoothing))
         elif algo == "dagger":
             labels = self._pad(episodes, "oracle_actions", T, np.int64)
-            losses = algos.dagger_loss(out.logits, mask, labels, valid, algos.DAggerConfig())
+            losses = algos.dagger_loss(out.logits, mask, labels, valid,
+                                       algos.DAggerConfig(label_smoothing=label_smoothing))
         elif algo == "sac":
             actions = self._pad(episodes, "actions", T, np.int64)
             rewards = self._pad(episodes, "rewards", T, np.float32)

@@ -267,12 +267,12 @@ def test_sac_phase_syncs_its_target_at_the_start_and_warms_up_the_critics_alone(
     assert stale > 1e-3  # BC moved the policy away from the target made at the start
 
     phase = Phase(algo="sac", updates=5, critic_warmup=2)
+    none = {"il_weight": 0.0, "label_smoothing": 0.0}
     assert [phase.learner_options(u) for u in (0, 1, 2)] == [
-        {"il_weight": 0.0, "sync_target": True, "critic_only": True},
-        {"il_weight": 0.0, "sync_target": False, "critic_only": True},
-        {"il_weight": 0.0, "sync_target": False, "critic_only": False}]
-    assert Phase(algo="bc", updates=5).learner_options(0) == {"il_weight": 0.0, "sync_target": False,
-                                                              "critic_only": False}
+        {**none, "sync_target": True, "critic_only": True},
+        {**none, "sync_target": False, "critic_only": True},
+        {**none, "sync_target": False, "critic_only": False}]
+    assert Phase(algo="bc", updates=5).learner_options(0) == {**none, "sync_target": False, "critic_only": False}
     alpha0 = float(learner.log_alpha.detach())
     stats = learner.update(records, "sac", **phase.learner_options(0))
     after = {k: v.clone() for k, v in learner.policy.state_dict().items()}
@@ -473,3 +473,34 @@ def test_every_shipped_config_loads_and_names_its_own_file():
         config = load_config(path, [])  # an unknown key or a bad value raises, naming it
         assert config.name == path.stem, path
         assert config.phases and all(p.updates > 0 for p in config.phases), path
+
+
+def test_a_phases_label_smoothing_reaches_the_bc_and_dagger_losses_and_bad_values_name_the_key(default_world):
+    import numpy as np
+    import torch
+
+    from learner.config import Phase
+    from vlndist import algos
+
+    mc = {"hidden": 16, "heads": 2, "language_layers": 1, "cross_layers": 1, "ffn": 32}
+    learner, records = _learner_on("cpu", default_world, mc, mode="teacher")
+    learner.set_lr(0.0)  # the weights stay put, so each loss below is of the same policy
+    phase = Phase(algo="bc", updates=5, label_smoothing=0.2)
+    assert phase.learner_options(0)["label_smoothing"] == 0.2
+    plain = learner.update(records, "bc")["train/bc_loss"]
+    smooth = learner.update(records, "bc", **phase.learner_options(0))["train/bc_loss"]
+    dagger = learner.update(records, "dagger", label_smoothing=0.2)["train/dagger_loss"]
+    # the same loss computed outside the learner, eval mode (no dropout) on both sides
+    learner.policy.eval()
+    with torch.no_grad():
+        out, x, valid = learner._forward(records)
+        labels = learner._pad(records, "oracle_actions", valid.shape[1], np.int64)
+        want = algos.bc_loss(out.logits, x.cand_mask, labels, valid, algos.BCConfig(0.2))["loss"]
+    assert smooth != pytest.approx(plain, abs=1e-4)  # smoothing changes the loss
+    assert smooth == pytest.approx(float(want), abs=1e-5) and dagger == pytest.approx(float(want), abs=1e-5)
+    with pytest.raises(ValueError, match="phase label_smoothing=1.0 is invalid: expected a number in"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 5, label_smoothing: 1.0}]"])
+    with pytest.raises(ValueError, match="phase label_smoothing=0.1 is invalid for algo='sac'"):
+        load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: sac, updates: 5, label_smoothing: 0.1}]"])
+    with pytest.raises(ValueError, match="label_smoothing=0.1 smooths bc or dagger labels, not 'reinforce'"):
+        learner.update(records, "reinforce", label_smoothing=0.1)
