@@ -2,6 +2,7 @@
 
     python benchmarks/policy_speed.py [--threads 2] [--seconds 2]
     python benchmarks/policy_speed.py --step-variants [--threads 2] [--seconds 2]
+    python benchmarks/policy_speed.py --widths 64,128,192,256 [--rounds 2] [--threads 2] [--seconds 2]
 
 For every model: parameter count; decisions/s of one acting step (language cached, inputs built beforehand,
 ``act(..., only_logits=True)`` as rollout workers, evaluation and the endpoint call it; beside it the same
@@ -15,6 +16,11 @@ synthetic world (generated into a temporary directory) with the ``objects`` feat
 three rounds in one run so machine load hits them alike: eager fp32 (what the workers run), the same step
 under ``torch.compile(dynamic=True)``, and under ``torch.autocast("cpu", torch.bfloat16)``; with the fp32
 and bf16 1024^3 matmuls timed in every round, the compile time and each variant's largest logit difference.
+
+``--widths`` times the Tree-Transformer's acting step at B = 64 at each ``hidden`` size (``ffn`` twice that,
+every other option its default; 128 is the default size, 64 what the training configs use), the widths
+alternated over ``--rounds`` rounds with the fp32 matmul timed in each: how the fraction of the matmul's
+FLOP/s grows with the width of the step's matmuls.
 """
 
 from __future__ import annotations
@@ -134,13 +140,46 @@ def step_variants(data, vocab, features, seconds: float, rounds: int = 3) -> Non
                       f"{flops / t[k] / p16:.1%} | {t['eager fp32'] / t[k]:.2f}x | {diff[k]:.1e} |")
 
 
+def width_sweep(data, vocab, features, widths: list[int], seconds: float, rounds: int) -> None:
+    """The ``--widths`` table (module docstring)."""
+    _, obs, _, steps, _ = random_steps(data, vocab, features, 64, "tree", 3)
+    x, B = steps[-1], 64
+    tokens = torch.from_numpy(obs["instruction"]).long()
+    print("| round | fp32 matmul GFLOP/s | hidden | parameters | decisions/s | MFLOP/decision | of matmul FLOP/s |")
+    print("|---|---|---|---|---|---|---|")
+    for r in range(rounds):
+        peak = matmul_flops(seconds / 2)
+        for h in widths:
+            cfg = {} if h == 128 else {"hidden": h, "ffn": 2 * h}  # 128 / 256 is the default
+            policy = build_policy("tree_transformer", cfg, len(vocab), features.dim).eval()
+            with torch.inference_mode():
+                lang = policy.encode_language(tokens, (tokens != 0).sum(1))
+                state = policy.initial_state(lang)
+                per_call = timed(lambda: policy.act(lang, state, x, only_logits=True), seconds)
+                with FlopCounterMode(display=False, custom_mapping=FLOP_FORMULAS) as fc:
+                    policy.act(lang, state, x, only_logits=True)
+            flops = fc.get_total_flops()
+            params = sum(p.numel() for p in policy.parameters())
+            print(f"| {r} | {peak / 1e9:.0f} | {h} | {params:,} | {B / per_call:,.0f} | {flops / B / 1e6:.1f} | "
+                  f"{flops / per_call / peak:.1%} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seconds", type=float, default=2.0)
     ap.add_argument("--step-variants", action="store_true",
                     help="time the Tree-Transformer step eager, compiled and under bf16 autocast, side by side")
+    ap.add_argument("--widths", default="", help="comma-separated hidden sizes: the Tree-Transformer step at B = 64 "
+                    "at each width instead of the table of models")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds of --widths, alternated")
     args = ap.parse_args()
+    try:
+        widths = [int(w) for w in args.widths.split(",") if w.strip()]
+    except ValueError:
+        ap.error(f"--widths must be comma-separated integers, got {args.widths!r}")
+    if any(w < 4 or w % 4 for w in widths):
+        ap.error(f"--widths must be multiples of 4 (the default 4 heads), got {args.widths!r}")
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
         generate_world(Path(tmp) / "w", seed=0)
@@ -149,6 +188,8 @@ def main() -> None:
         features = FeatureStore.open(data.root, "objects")
         if args.step_variants:
             return step_variants(data, vocab, features, args.seconds)
+        if widths:
+            return width_sweep(data, vocab, features, widths, args.seconds, args.rounds)
         peak = matmul_flops(args.seconds)
         print(f"torch {torch.__version__}, {args.threads} threads; fp32 1024^3 matmul: {peak / 1e9:.1f} GFLOP/s\n")
         rows = []
