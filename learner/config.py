@@ -98,9 +98,9 @@ class Phase:
 
     def learner_options(self, update: int) -> dict:
         """What ``Learner.update`` needs from this phase at its ``update`` (0-based), the same for both drivers:
-        the imitation weight and the label smoothing; for sac, ``sync_target`` at the phase's first update (the target critics start as
-        a copy of the policy being fine-tuned, not of whatever they were when the previous phases began) and
-        ``critic_only`` during the critic warm-up."""
+        the imitation weight and the label smoothing; for sac, ``sync_target`` at the phase's first update (the
+        target critics start as a copy of the policy being fine-tuned, not of whatever they were when the
+        previous phases began) and ``critic_only`` during the critic warm-up."""
         sac = self.algo == "sac"
         return {"il_weight": self.il_weight, "label_smoothing": float(self.label_smoothing),
                 "sync_target": sac and update == 0,

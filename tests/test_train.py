@@ -490,7 +490,7 @@ def test_a_phases_label_smoothing_reaches_the_bc_and_dagger_losses_and_bad_value
     plain = learner.update(records, "bc")["train/bc_loss"]
     smooth = learner.update(records, "bc", **phase.learner_options(0))["train/bc_loss"]
     dagger = learner.update(records, "dagger", label_smoothing=0.2)["train/dagger_loss"]
-    # the same loss computed outside the learner, eval mode (no dropout) on both sides
+    # the same loss computed outside the learner (this model has no dropout, so train and eval mode agree)
     learner.policy.eval()
     with torch.no_grad():
         out, x, valid = learner._forward(records)
