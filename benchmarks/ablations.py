@@ -112,9 +112,10 @@ D7_BC_ONLY = {False: "phases=[{algo: bc, updates: 3600}]", True: "phases=[{algo:
 
 SEQ, PANO, TREE_SPACE = "model_config.history=sequence", "env.action_space=panoramic", "env.action_space=tree"
 # the tree action space reads every candidate's heading at the node it leaves from (the Tree-Transformer's
-# angle_frame "node"): its candidates leave from several nodes, and the turn a move x-via-y takes at y is what
-# an instruction names. The panoramic rows keep R2R's agent-relative headings, which scored 0.06 higher
-# there than the node frame (fifteenth session, docs/RESULTS.md)
+# angle_frame "node"): the tree paper's "Tree-based Action Space" records each new node's "relative position
+# with the parent node", and its candidates leave from several nodes. The panoramic rows keep R2R's
+# agent-relative headings, the baseline's better frame (0.432 against 0.380 in the node frame over five seeds,
+# fifteenth session, docs/RESULTS.md)
 TREE_ACTION = (TREE_SPACE, "model_config.angle_frame=node")
 COMBINED, TNDTW = "env.reward=combined", "env.reward=tree_ndtw"
 
