@@ -87,7 +87,17 @@ class Learner:
         lang = self._language(records, self.policy)
         valid_t = torch.from_numpy(valid).to(self.device)
         out = self.policy.evaluate(lang, x, valid_t)
-        return out, x, valid_t
+        return out, x, valid_t, obs
+
+    def _on_track(self, obs: dict, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Targets and labelled steps (B, T) of the on-track loss: each decision's viewpoint against its
+        episode's gold path (``algos.on_track_labels``)."""
+        env = self.env
+        vp = np.asarray(obs["viewpoint"])
+        gold = env.ep_gold[np.asarray(obs["episode"])]  # (B, T, R), padded with the goal
+        targets, labelled = algos.on_track_labels(env.world.dist(vp[..., None], gold).min(axis=-1))
+        return (torch.from_numpy(targets).to(self.device),
+                torch.from_numpy(labelled).to(self.device) & valid.bool())
 
     def _language(self, records, policy):
         tokens = torch.from_numpy(self.env.ep_tokens[np.asarray([r.episode for r in records])]).long().to(self.device)
@@ -145,7 +155,7 @@ class Learner:
         if sync_target:
             algos.soft_update(self.target, self.policy, 1.0)
         self.policy.train()
-        out, x, valid = self._forward(episodes)
+        out, x, valid, obs = self._forward(episodes)
         T = valid.shape[1]
         mask = x.cand_mask
         if algo == "bc":
@@ -189,6 +199,11 @@ class Learner:
             elbo = algos.elbo_loss(terms["kl"], terms["recon"], valid, cfg)
             loss = loss + elbo
             stats["train/elbo"] = float(elbo)
+        track_weight = getattr(self.policy.config, "on_track_weight", 0)
+        if track_weight and not critic_only:
+            track = algos.on_track_loss(out.aux["on_track"], *self._on_track(obs, valid))
+            loss = loss + track_weight * track["loss"]
+            stats.update({f"train/on_track_{k}": float(v.detach()) for k, v in track.items()})
         self.optimizer.zero_grad(set_to_none=True)
         self.alpha_optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -471,3 +471,25 @@ def test_config_validation_names_the_field(cls, field, value):
 def test_beta_min_above_beta0_is_rejected():
     with pytest.raises(ValueError, match="beta_min"):
         DAggerConfig(beta0=0.5, beta_min=0.6)
+
+
+def test_on_track_labels_and_loss_against_hand_values():
+    from vlndist.algos import OnTrackConfig, on_track_labels, on_track_loss
+
+    # on a gold viewpoint, 1 m off (left out), 3 m off; the paper's 2 m margin and a 0.5 m "on" radius
+    targets, labelled = on_track_labels(np.array([[0.0, 1.0, 3.0]]))
+    assert targets.tolist() == [[1.0, 0.0, 0.0]] and labelled.tolist() == [[True, False, True]]
+    targets, labelled = on_track_labels(np.array([[1.0]]), OnTrackConfig(on_m=1.5, off_m=2.0))
+    assert targets.tolist() == [[1.0]] and labelled.tolist() == [[True]]
+    with pytest.raises(ValueError, match="off_m must be >= 0.5"):
+        OnTrackConfig(off_m=0.2)
+    logits = torch.tensor([[2.0, 5.0, -1.0]], requires_grad=True)
+    out = on_track_loss(logits, torch.tensor([[1.0, 0.0, 0.0]]), torch.tensor([[True, False, True]]))
+    # mean over the two labelled steps of -log sigmoid(2) and -log(1 - sigmoid(-1)); the 1 m step is left out
+    want = (math.log1p(math.exp(-2.0)) + math.log1p(math.exp(-1.0))) / 2
+    close(out["loss"], want)
+    close(out["accuracy"], 1.0)
+    close(out["on_fraction"], 0.5)
+    out["loss"].backward()
+    sig = lambda z: 1 / (1 + math.exp(-z))  # noqa: E731
+    close(logits.grad, [[(sig(2.0) - 1) / 2, 0.0, sig(-1.0) / 2]])

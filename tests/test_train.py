@@ -493,7 +493,7 @@ def test_a_phases_label_smoothing_reaches_the_bc_and_dagger_losses_and_bad_value
     # the same loss computed outside the learner (this model has no dropout, so train and eval mode agree)
     learner.policy.eval()
     with torch.no_grad():
-        out, x, valid = learner._forward(records)
+        out, x, valid, _ = learner._forward(records)
         labels = learner._pad(records, "oracle_actions", valid.shape[1], np.int64)
         want = algos.bc_loss(out.logits, x.cand_mask, labels, valid, algos.BCConfig(0.2))["loss"]
     assert smooth != pytest.approx(plain, abs=1e-4)  # smoothing changes the loss
@@ -504,3 +504,42 @@ def test_a_phases_label_smoothing_reaches_the_bc_and_dagger_losses_and_bad_value
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: sac, updates: 5, label_smoothing: 0.1}]"])
     with pytest.raises(ValueError, match="label_smoothing=0.1 smooths bc or dagger labels, not 'reinforce'"):
         learner.update(records, "reinforce", label_smoothing=0.1)
+
+
+def test_the_on_track_loss_labels_each_decision_by_its_distance_to_the_gold_path_and_trains_its_head(default_world):
+    import numpy as np
+    import torch
+
+    from vlndist import algos
+
+    mc = {"hidden": 16, "heads": 2, "language_layers": 1, "cross_layers": 1, "ffn": 32, "on_track_weight": 0.5}
+    learner, records = _learner_on("cpu", default_world, mc, mode="sample")  # sampled walks leave the path
+    env = learner.env
+    with torch.no_grad():
+        out, x, valid, obs = learner._forward(records)
+        targets, labelled = learner._on_track(obs, valid)
+    # the labels, one decision at a time: the geodesic distance from the viewpoint the decision is taken at
+    # to the nearest viewpoint of the record's gold path
+    n_on = n_off = 0
+    for i, r in enumerate(records):
+        gold = env.episodes[r.episode].path
+        scan = env.world.scan_of(int(obs["viewpoint"][i, 0]))
+        for t in range(r.steps):
+            g = int(obs["viewpoint"][i, t])
+            d = min(float(env.world.dist(g, env.world.global_index(scan.name, p))) for p in gold)
+            assert bool(labelled[i, t]) == (d <= 0.5 or d > 2.0), (r.instr_id, t, d)
+            if labelled[i, t]:
+                assert float(targets[i, t]) == float(d <= 0.5)
+                n_on, n_off = n_on + (d <= 0.5), n_off + (d > 2.0)
+        assert not bool(labelled[i, r.steps:].any())  # padding steps carry no label
+    assert n_on and n_off, "the sampled walks should hold both on- and off-track decisions"
+    assert out.aux["on_track"].shape == valid.shape
+    before = {k: v.clone() for k, v in learner.policy.track_head.state_dict().items()}
+    stats = learner.update(records, "bc")
+    assert stats["train/on_track_loss"] > 0 and 0.0 <= stats["train/on_track_accuracy"] <= 1.0
+    assert any(not torch.equal(before[k], v) for k, v in learner.policy.track_head.state_dict().items())
+    want = algos.on_track_loss(out.aux["on_track"], targets, labelled)["loss"]  # the weights before the update
+    assert float(want) == pytest.approx(stats["train/on_track_loss"], abs=1e-5)
+    # without the weight there is no head and no term
+    plain, records = _learner_on("cpu", default_world, {**mc, "on_track_weight": 0.0}, mode="sample")
+    assert plain.policy.track_head is None and "train/on_track_loss" not in plain.update(records, "bc")

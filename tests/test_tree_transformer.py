@@ -468,3 +468,22 @@ def test_node_frame_inputs_do_not_depend_on_the_heading_after_a_forced_return(de
         at = x.node_heading[torch.arange(6), x.pointer]
         assert torch.allclose(at, torch.tensor([0.0, 1.0]).expand(6, 2), atol=1e-5)
         obs, _, done, _ = env.step(env.teacher_actions())
+
+
+def test_word_dropout_replaces_only_words_and_only_while_training():
+    from vlndist.data.tokenizer import Vocabulary
+    from vlndist.models.core import word_dropout
+
+    pad, unk, cls, eos = Vocabulary.pad_id, Vocabulary.unk_id, Vocabulary.cls_id, Vocabulary.eos_id
+    tokens = torch.tensor([[cls] + list(range(4, 404)) + [eos, pad, pad]] * 8)
+    torch.manual_seed(0)
+    out = word_dropout(tokens, 0.25, training=True)
+    words = tokens > eos
+    assert torch.equal(out[~words], tokens[~words])  # CLS, EOS and padding are never replaced
+    changed = out != tokens
+    assert bool((out[changed] == unk).all())
+    assert 0.22 < float(changed[words].float().mean()) < 0.28  # about p of the words
+    assert torch.equal(word_dropout(tokens, 0.25, training=False), tokens)
+    assert torch.equal(word_dropout(tokens, 0.0, training=True), tokens)
+    with pytest.raises(ValueError, match="word_dropout must be in"):
+        TreeTransformerConfig(word_dropout=1.0)

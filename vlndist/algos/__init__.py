@@ -9,6 +9,7 @@ hyper-parameters in one frozen, validated dataclass each). All take the per-step
 - :mod:`.reinforce`: REINFORCE with a baseline, entropy bonus and truncated importance ratios;
 - :mod:`.sac_discrete`: SAC-discrete over masked candidates, with target networks and demonstrations;
 - :mod:`.elbo`: the AVAST ELBO (Eq. 16) as an auxiliary loss;
+- :mod:`.on_track`: on-track prediction (r2r-external-memory paper, section 3.2) as an auxiliary loss;
 - :mod:`.common`: :func:`masked_log_softmax` and the other masked helpers they share.
 """
 
@@ -16,14 +17,15 @@ from .bc import BCConfig, bc_loss, cross_entropy
 from .common import gather_actions, masked_entropy, masked_log_softmax, masked_mean, masked_softmax
 from .dagger import DAggerConfig, beta_at, dagger_loss, mix_actions
 from .elbo import ELBOConfig, elbo_loss
+from .on_track import OnTrackConfig, on_track_labels, on_track_loss
 from .reinforce import REINFORCEConfig, discounted_returns, reinforce_loss, truncated_ratios
 from .sac_discrete import (SACDiscreteConfig, init_log_alpha, sac_discrete_loss, soft_state_value, soft_update,
                            target_entropy, td_targets)
 
 __all__ = [
-    "BCConfig", "DAggerConfig", "ELBOConfig", "REINFORCEConfig", "SACDiscreteConfig",
+    "BCConfig", "DAggerConfig", "ELBOConfig", "OnTrackConfig", "REINFORCEConfig", "SACDiscreteConfig",
     "bc_loss", "beta_at", "cross_entropy", "dagger_loss", "discounted_returns", "elbo_loss", "gather_actions",
-    "init_log_alpha", "masked_entropy", "masked_log_softmax", "masked_mean", "masked_softmax", "mix_actions",
+    "init_log_alpha", "masked_entropy", "masked_log_softmax", "masked_mean", "masked_softmax", "mix_actions", "on_track_labels", "on_track_loss",
     "reinforce_loss", "sac_discrete_loss", "soft_state_value", "soft_update", "target_entropy", "td_targets",
     "truncated_ratios",
 ]

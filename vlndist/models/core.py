@@ -78,6 +78,16 @@ def masked_logits(scores: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return scores.masked_fill(~mask, NEG_INF)
 
 
+def word_dropout(tokens: torch.Tensor, p: float, training: bool) -> torch.Tensor:
+    """Instruction ids (B, L) with each word (an id above ``[EOS]``: not padding, ``[UNK]``, ``[CLS]`` or
+    ``[EOS]``) replaced by ``[UNK]`` with probability ``p`` while training (word dropout, Iyyer et al. 2015;
+    the instruction-side counterpart of :func:`feature_dropout`). Unchanged in evaluation or with p = 0."""
+    if not training or p == 0.0:
+        return tokens
+    drop = (tokens > Vocabulary.eos_id) & (torch.rand(tokens.shape, device=tokens.device) < p)
+    return tokens.masked_fill(drop, Vocabulary.unk_id)
+
+
 def feature_dropout(f: torch.Tensor, p: float, training: bool) -> torch.Tensor:
     """Dropout on raw view features (R2R-EnvDrop's feature dropout), equal in distribution to
     ``F.dropout(f, p, training)``: every element kept with probability 1 - p and scaled by 1 / (1 - p).

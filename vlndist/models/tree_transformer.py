@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .core import Language, Policy, StepOutput, feature_dropout, masked_logits
+from .core import Language, Policy, StepOutput, feature_dropout, masked_logits, word_dropout
 from .inputs import StepInputs
 
 ANGLE_TILE = 32  # (sin h, cos h, sin e, cos e) tiled to 128 values
@@ -74,6 +74,15 @@ class TreeTransformerConfig:
     # instruction names it, instead of the turn from the pointer's heading) and after a walk back, where the
     # agent stands on a node facing away from the way it first came (the forced error-and-correction of Fig. 1c)
     angle_frame: str = "agent"
+    # word dropout while training: each instruction word (not CLS, EOS or padding) replaced by [UNK] with this
+    # probability, so the policy cannot key a route on one memorised wording (train SR 0.82 against 0.60 on new
+    # paths of the same houses for the quickstart's policy)
+    word_dropout: float = 0.0
+    # weight of the on-track auxiliary loss (0: off, and no head). The r2r-external-memory paper, section 3.2
+    # ("Contrastive Training for Alignment-Aware Joint Representations"): the joint representation predicts
+    # whether the agent's viewpoint is on the instruction's trajectory; here the CLS state after the cross-modal
+    # layers, at every decision (vlndist.algos.on_track)
+    on_track_weight: float = 0.0
 
     def __post_init__(self):
         for name in ("hidden", "heads", "ffn", "max_depth", "max_positions", "max_words"):
@@ -91,8 +100,11 @@ class TreeTransformerConfig:
             raise ValueError(f"TreeTransformerConfig.language_update must be 'cls' or 'all', got {self.language_update!r}")
         if not 0.0 <= self.feature_dropout < 1.0:
             raise ValueError(f"TreeTransformerConfig.feature_dropout must be in [0, 1), got {self.feature_dropout!r}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"TreeTransformerConfig.dropout must be in [0, 1), got {self.dropout!r}")
+        for name in ("dropout", "word_dropout"):
+            if not isinstance(getattr(self, name), (int, float)) or not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"TreeTransformerConfig.{name} must be in [0, 1), got {getattr(self, name)!r}")
+        if not isinstance(self.on_track_weight, (int, float)) or self.on_track_weight < 0:
+            raise ValueError(f"TreeTransformerConfig.on_track_weight must be a number >= 0, got {self.on_track_weight!r}")
 
 
 def _turn(angle: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
@@ -257,11 +269,13 @@ class TreeTransformer(Policy):
         self.txt_layers = nn.ModuleList(_Block(h, c.heads, c.ffn, c.dropout, cross=True) for _ in range(c.cross_layers))
         mlp = lambda out: nn.Sequential(nn.Linear(h, h), nn.GELU(), nn.Linear(h, out))  # noqa: E731
         self.score, self.q1_head, self.q2_head, self.value_head = mlp(1), mlp(1), mlp(1), mlp(1)
+        self.track_head = mlp(1) if c.on_track_weight else None
 
     # --- language, once per episode -------------------------------------------------------------------
     def encode_language(self, tokens: torch.Tensor, lengths: torch.Tensor) -> Language:
         L = int(lengths.max()) if len(lengths) else 1
         tokens = tokens[:, :L]  # trim the padding the whole batch shares
+        tokens = word_dropout(tokens, self.config.word_dropout, self.training)
         mask = torch.arange(L, device=tokens.device)[None, :] < lengths[:, None]
         x = self.word(tokens) + self.word_pos(torch.arange(L, device=tokens.device))[None]
         allowed = additive_mask(mask[:, None, :].expand(-1, L, L) | torch.eye(L, dtype=torch.bool, device=tokens.device),
@@ -374,7 +388,8 @@ class TreeTransformer(Policy):
         q1 = self.q1_head(fused).squeeze(-1).masked_fill(~inputs.cand_mask, 0.0)
         q2 = self.q2_head(fused).squeeze(-1).masked_fill(~inputs.cand_mask, 0.0)
         value = self.value_head(cls).squeeze(-1)
-        return StepOutput(logits, value, q1, q2, None, {})
+        aux = {} if self.track_head is None else {"on_track": self.track_head(cls).squeeze(-1)}
+        return StepOutput(logits, value, q1, q2, None, aux)
 
     def evaluate(self, language: Language, inputs: StepInputs, valid: torch.Tensor) -> StepOutput:
         """Stateless given the tree: every valid step of every episode, batched. Only the valid (episode, step)
@@ -398,12 +413,13 @@ class TreeTransformer(Policy):
                            flat.select(group).trim())
             pad = C - out.logits.shape[1]
             parts.append((F.pad(out.logits, (0, pad), value=float("-inf")), out.value,
-                          F.pad(out.q1, (0, pad)), F.pad(out.q2, (0, pad))))
-        logits, value, q1, q2 = (torch.cat(t) for t in zip(*parts))
+                          F.pad(out.q1, (0, pad)), F.pad(out.q2, (0, pad)), out.aux.get("on_track", out.value)))
+        logits, value, q1, q2, track = (torch.cat(t) for t in zip(*parts))
 
         def full(t: torch.Tensor, fill: torch.Tensor) -> torch.Tensor:
             return fill.index_copy(0, order, t).reshape((B, T) + tuple(t.shape[1:]))
 
         zeros = q1.new_zeros(mask.shape)
+        aux = {} if self.track_head is None else {"on_track": full(track, track.new_zeros(B * T))}
         return StepOutput(full(logits, masked_logits(zeros, mask)), full(value, value.new_zeros(B * T)),
-                          full(q1, zeros), full(q2, zeros), None, {})
+                          full(q1, zeros), full(q2, zeros), None, aux)
