@@ -159,12 +159,13 @@ def test_each_flag_changes_exactly_what_it_names():
 
 
 @pytest.mark.parametrize("kw", [{}, {"depth_embedding": False, "tree_attention": False}, {"history": "sequence"},
-                                {"angle_features": "fourier"}, {"angle_frame": "node"}])
+                                {"angle_features": "fourier"}, {"angle_frame": "node"}, {"on_track_weight": 1.0}])
 def test_every_parameter_gets_a_gradient(kw):
     m = model(**kw).train()
     x = make_inputs()
     out = m.act(language(m), None, x)
     loss = out.logits[x.cand_mask].sum() + out.value.sum() + out.q1.sum() + out.q2.sum()
+    loss = loss + sum(v.sum() for v in out.aux.values())
     loss.backward()
     missing = [n for n, p in m.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert missing == []
@@ -487,3 +488,30 @@ def test_word_dropout_replaces_only_words_and_only_while_training():
     assert torch.equal(word_dropout(tokens, 0.0, training=True), tokens)
     with pytest.raises(ValueError, match="word_dropout must be in"):
         TreeTransformerConfig(word_dropout=1.0)
+
+
+def test_stop_veto_masks_stop_only_when_acting_and_the_on_track_head_says_lost():
+    x = make_inputs()
+    plain = model(on_track_weight=1.0)
+    with torch.no_grad():
+        base = plain.act(language(plain), None, x)
+        p_on = float(torch.sigmoid(base.aux["on_track"][0]))
+    stop = x.stop_mask[0]
+    assert torch.isfinite(base.logits[0, stop]).all()
+    for thr, vetoed in ((min(0.99, p_on + 0.01), True), (max(0.01, p_on - 0.01), False)):
+        m = model(on_track_weight=1.0, stop_veto=thr)  # the same weights (same seed)
+        with torch.no_grad():
+            out = m.act(language(m), None, x)
+            fast = m.act(language(m), None, x, only_logits=True)
+        assert bool(torch.isinf(out.logits[0, stop]).all()) == vetoed, (thr, p_on)
+        assert torch.equal(out.logits, fast.logits)  # the acting path (only_logits) vetoes the same way
+        assert torch.equal(out.logits[0, ~stop], base.logits[0, ~stop])  # the other candidates are untouched
+        m.train()
+        assert torch.equal(m.act(language(m), None, x).logits[0, stop], base.logits[0, stop])  # not while training
+    # STOP stays when it is the only valid action
+    only = dataclasses.replace(x, cand_mask=x.stop_mask.clone())
+    m = model(on_track_weight=1.0, stop_veto=0.99)
+    with torch.no_grad():
+        assert torch.isfinite(m.act(language(m), None, only).logits[0, stop]).all()
+    with pytest.raises(ValueError, match="stop_veto needs the on-track head"):
+        TreeTransformerConfig(stop_veto=0.5)

@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .core import Language, Policy, StepOutput, feature_dropout, masked_logits, word_dropout
+from .core import NEG_INF, Language, Policy, StepOutput, feature_dropout, masked_logits, word_dropout
 from .inputs import StepInputs
 
 ANGLE_TILE = 32  # (sin h, cos h, sin e, cos e) tiled to 128 values
@@ -83,6 +83,10 @@ class TreeTransformerConfig:
     # whether the agent's viewpoint is on the instruction's trajectory; here the CLS state after the cross-modal
     # layers, at every decision (vlndist.algos.on_track)
     on_track_weight: float = 0.0
+    # acting only (not while training): where the on-track head's probability is below this, STOP is masked
+    # (0: off; needs on_track_weight), so a policy that believes it has left the instruction's path keeps
+    # searching instead of stopping (the regretful agent's use of a progress estimate, Ma et al. 2019)
+    stop_veto: float = 0.0
 
     def __post_init__(self):
         for name in ("hidden", "heads", "ffn", "max_depth", "max_positions", "max_words"):
@@ -105,6 +109,10 @@ class TreeTransformerConfig:
                 raise ValueError(f"TreeTransformerConfig.{name} must be in [0, 1), got {getattr(self, name)!r}")
         if not isinstance(self.on_track_weight, (int, float)) or self.on_track_weight < 0:
             raise ValueError(f"TreeTransformerConfig.on_track_weight must be a number >= 0, got {self.on_track_weight!r}")
+        if not isinstance(self.stop_veto, (int, float)) or not 0.0 <= self.stop_veto < 1.0:
+            raise ValueError(f"TreeTransformerConfig.stop_veto must be in [0, 1), got {self.stop_veto!r}")
+        if self.stop_veto and not self.on_track_weight:
+            raise ValueError("TreeTransformerConfig.stop_veto needs the on-track head: set on_track_weight > 0")
 
 
 def _turn(angle: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
@@ -383,12 +391,16 @@ class TreeTransformer(Policy):
         cand = vis[:, first:]
         fused = cls[:, None, :] * cand
         logits = masked_logits(self.score(fused).squeeze(-1), inputs.cand_mask)
+        veto = self.config.stop_veto and not self.training
+        aux = {} if self.track_head is None or (only_logits and not veto) else {"on_track": self.track_head(cls).squeeze(-1)}
+        if veto:
+            lost = (torch.sigmoid(aux["on_track"]) < self.config.stop_veto) & (inputs.cand_mask & ~inputs.stop_mask).any(-1)
+            logits = logits.masked_fill(inputs.stop_mask & lost[:, None], NEG_INF)
         if only_logits:
-            return StepOutput(logits, None, None, None, None, {})
+            return StepOutput(logits, None, None, None, None, aux)
         q1 = self.q1_head(fused).squeeze(-1).masked_fill(~inputs.cand_mask, 0.0)
         q2 = self.q2_head(fused).squeeze(-1).masked_fill(~inputs.cand_mask, 0.0)
         value = self.value_head(cls).squeeze(-1)
-        aux = {} if self.track_head is None else {"on_track": self.track_head(cls).squeeze(-1)}
         return StepOutput(logits, value, q1, q2, None, aux)
 
     def evaluate(self, language: Language, inputs: StepInputs, valid: torch.Tensor) -> StepOutput:
