@@ -45,6 +45,9 @@ class SynthConfig:
     max_path_m                25.0     longest gold path, in metres
     door_reach_m              2.5      a viewpoint this close to a doorway sees into the next room
     object_reach_m            4.0      ... the objects of that room this close to it
+    doorway_sight_m           0.0      a viewpoint also sees, through a doorway of its room, the objects of
+                                       the room behind it this close whose line of sight passes through the
+                                       opening (0: off, the door_reach_m rule alone)
     landmark_reach_m          1.8      a stop landmark's footprint lies this close to the goal
     min_box_px                4        views where an object's box is narrower are dropped
     ========================  =======  ==========================================================
@@ -69,6 +72,7 @@ class SynthConfig:
     max_path_m: float = 25.0
     door_reach_m: float = 2.5
     object_reach_m: float = 4.0
+    doorway_sight_m: float = 0.0
     landmark_reach_m: float = 1.8
     min_box_px: int = 4
 
@@ -109,6 +113,8 @@ class SynthConfig:
         for name in ("door_reach_m", "object_reach_m", "landmark_reach_m"):
             if getattr(self, name) <= 0:
                 bad(name, "must be positive")
+        if self.doorway_sight_m < 0:
+            bad("doorway_sight_m", "must be at least 0 (0: off)")
         if not 1 <= self.min_box_px <= 100:
             bad("min_box_px", "must lie in [1, 100] pixels")
 

@@ -59,7 +59,7 @@ def _viewpoint_visibility(house: House, door_reach: float) -> np.ndarray:
 
 def _house_objects(house: House, cfg: SynthConfig) -> tuple[list[dict], list[list[int]]]:
     """Per viewpoint the REVERIE object dict and the indices of objects that project into some view."""
-    seen = visible_objects(house, cfg.door_reach_m, cfg.object_reach_m)
+    seen = visible_objects(house, cfg.door_reach_m, cfg.object_reach_m, cfg.doorway_sight_m)
     pairs = [(v, k) for v, ks in enumerate(seen) for k in ks]      # one projection call for the house
     all_corners = np.array([o.corners() for o in house.objects]).reshape(-1, 8, 3)
     vs = np.array([v for v, _ in pairs], dtype=np.int64)

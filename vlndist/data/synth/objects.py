@@ -248,13 +248,32 @@ def stair_objects(room: Room, top: float, objs: list) -> None:
 
 # ----------------------------------------------------------------------------------------------- visibility
 
-def visible_objects(house: House, door_reach: float, object_reach: float) -> list[list[int]]:
+def through_doorway(p: np.ndarray, c: np.ndarray, door) -> bool:
+    """Whether the straight line from camera ``p`` to point ``c`` (both (3,), metres) passes through the opening
+    of ``door``: it crosses the door's wall line between the two sides, within the opening's half-width, and
+    both stand on the door's floor. Rooms are convex rectangles, so a line from a viewpoint to its own room's
+    doorway and on into the room behind meets no other wall."""
+    n = np.array(door.normal, dtype=np.float64)
+    o = np.array(door.pos, dtype=np.float64)
+    sp, sc = float((p[:2] - o) @ n), float((c[:2] - o) @ n)
+    if sp * sc >= 0:  # both on one side of the wall
+        return False
+    q = p[:2] + (c[:2] - p[:2]) * (sp / (sp - sc))  # where the line meets the wall
+    tangent = np.array([-n[1], n[0]])
+    return abs(float((q - o) @ tangent)) <= door.width / 2
+
+
+def visible_objects(house: House, door_reach: float, object_reach: float, doorway_sight: float = 0.0) -> list[list[int]]:
     """For each viewpoint, indices into ``house.objects`` of the objects it can see: its own room's, and
-    those of a room behind a doorway within ``door_reach`` metres that are within ``object_reach``."""
+    those of a room behind a doorway within ``door_reach`` metres that are within ``object_reach``. With
+    ``doorway_sight`` > 0, also those of a room behind a doorway of its room (on the same floor) that are
+    within ``doorway_sight`` metres and whose centre it sees through the opening (:func:`through_doorway`), as
+    one sees into the next room through an open door from across a room."""
     by_room: dict[int, list[int]] = {}
     centers = np.array([o.center for o in house.objects]) if house.objects else np.zeros((0, 3))
     for k, o in enumerate(house.objects):
         by_room.setdefault(o.room, []).append(k)
+    floor_of = {r.id: r.floor for r in house.rooms}
     out = []
     for v, room in enumerate(house.vp_room):
         p = house.positions[v]
@@ -264,10 +283,16 @@ def visible_objects(house: House, door_reach: float, object_reach: float) -> lis
                 continue
             other = d.b if room == d.a else d.a
             door_pt = np.array([d.pos[0], d.pos[1], d.z + 1.5])
-            if np.linalg.norm(p - door_pt) > door_reach:
+            near = np.linalg.norm(p - door_pt) <= door_reach
+            sight = doorway_sight > 0 and floor_of[room] == floor_of[other]
+            if not (near or sight):
                 continue
             for k in by_room.get(other, []):
-                if k not in seen and np.linalg.norm(centers[k] - p) <= object_reach:
+                if k in seen:
+                    continue
+                dist = np.linalg.norm(centers[k] - p)
+                if (near and dist <= object_reach) or (sight and dist <= doorway_sight
+                                                        and through_doorway(p, centers[k], d)):
                     seen.append(k)
         out.append(sorted(seen))
     return out
