@@ -73,7 +73,10 @@ FULL_BASES = {
     # the earlier protocols' tables: the "clean-BC protocol" (beta0 1, gold paths only, then 1,000 REINFORCE
     # updates; sixth to ninth sessions) and the "lr 1e-3 protocol" (this one at lr 1e-3 with no weight
     # average; eleventh and twelfth sessions)
-    "tree": ("configs/quickstart.yaml", ["time_budget_s=0", "eval_every=200", "checkpoint_every=100000",
+    # on the world these tables were measured on (the quickstart's before it set doorway_sight_m, seventeenth
+    # session), so the committed tables stay reproducible
+    "tree": ("configs/quickstart.yaml", ["synthetic={train_houses: 64, val_seen_paths_per_house: 2}",
+                                         "time_budget_s=0", "eval_every=200", "checkpoint_every=100000",
                                          "lr=0.002", "weight_average=0.998",
                                          "phases=[{algo: bc, updates: 1200, beta0: 0.6}, "
                                          "{algo: reinforce, updates: 400, lr: 0.0001}]"]),

@@ -8,10 +8,15 @@
 # 2,212 updates, 0.568 / 0.560; docs/RESULTS.md). The world
 # has 64 training houses (the default world's 16 are too few for the policy to generalise). Object features
 # share the instruction words' embeddings.
+# Seventeenth session: a viewpoint sees into the next room through a doorway of its room along a line of sight,
+# up to 12 m (doorway_sight_m; docs/SYNTHETIC_WORLD.md). Without it an exit is invisible from more than 2.5 m
+# away, and the policy guessed exits it could not see (train SR 0.82 against 0.60 on new paths of the same
+# houses): one thread beside another run, val_unseen 0.608 (12 m) and 0.588 / 0.571 (8 m, seeds 0 / 1) against
+# 0.552 / 0.537 / 0.544 without (docs/RESULTS.md). The same houses, graphs and instructions as before.
 name: quickstart
 data: synthetic
 synthetic_seed: 0
-synthetic: {train_houses: 64, val_seen_paths_per_house: 2}
+synthetic: {train_houses: 64, val_seen_paths_per_house: 2, doorway_sight_m: 12.0}
 train_split: train
 select_split: val_seen
 eval_splits: [val_seen, val_unseen]

@@ -363,3 +363,46 @@ def test_statistics_of_the_real_sample():
     assert stats["scans"] >= 1 and stats["mean_degree"] > 2
     assert "rooms_per_house" not in stats            # no world.json there
     assert 5.0 <= stats["path_m"]["mean"] <= 15.0
+
+
+def test_a_line_through_a_doorway_crosses_the_wall_within_the_opening():
+    from vlndist.data.synth.layout import Door
+    from vlndist.data.synth.objects import through_doorway
+
+    door = Door(a=0, b=1, pos=(0.0, 0.0), normal=(0.0, 1.0), z=0.0, width=1.0)  # wall y = 0, opening |x| <= 0.5
+    p = np.array([0.0, -3.0, 1.5])
+    assert through_doorway(p, np.array([0.0, 2.0, 1.0]), door)           # straight through
+    assert through_doorway(p, np.array([0.8, 2.0, 1.0]), door)           # crosses at x = 0.48
+    assert not through_doorway(p, np.array([1.2, 2.0, 1.0]), door)       # crosses at x = 0.72: the wall
+    assert not through_doorway(p, np.array([0.0, -1.0, 1.0]), door)      # on the viewpoint's side
+    assert through_doorway(np.array([3.0, -0.5, 1.5]), np.array([-3.0, 0.5, 1.0]), door)  # slanted, at x = 0
+
+
+def test_doorway_sight_adds_only_objects_seen_through_an_opening_and_is_off_by_default(small, tmp_path):
+    from vlndist.data.synth.generate import build_one_house
+    from vlndist.data.synth.objects import through_doorway, visible_objects
+
+    assert SynthConfig().doorway_sight_m == 0.0
+    with pytest.raises(ValueError, match="doorway_sight_m"):
+        SynthConfig(doorway_sight_m=-1.0)
+    house = build_one_house(SMALL, 7, 0).house
+    base = visible_objects(house, SMALL.door_reach_m, SMALL.object_reach_m)
+    sight = visible_objects(house, SMALL.door_reach_m, SMALL.object_reach_m, doorway_sight=8.0)
+    added = 0
+    for v, (a, b) in enumerate(zip(base, sight)):
+        assert set(a) <= set(b)
+        for k in set(b) - set(a):
+            o, room = house.objects[k], house.vp_room[v]
+            p, c = house.positions[v], np.array(o.center)
+            doors = [d for d in house.doors if {d.a, d.b} == {room, o.room}]
+            assert doors and np.linalg.norm(c - p) <= 8.0
+            assert any(through_doorway(p, c, d) for d in doors), (v, k)
+            added += 1
+    assert added > 0  # the rule sees into other rooms from farther than door_reach_m
+    # the option changes the object files and nothing else: same graphs, same instructions
+    seen = tmp_path / "sight"
+    generate_world(seen, dataclasses.replace(SMALL, doorway_sight_m=8.0), seed=7)
+    a, b = _files(small), _files(seen)
+    assert a.keys() == b.keys()
+    differ = {k for k in a if a[k] != b[k]}
+    assert differ and all(k.startswith("objects/") or k == "world.json" for k in differ)
