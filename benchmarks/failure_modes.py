@@ -7,7 +7,9 @@ directory the run trained on (``data:`` of ``RUN/config.yaml``, or ``--data``). 
 (the final viewpoint within 3 m of the goal along the graph, the SR criterion); the first move that is not
 the gold path's next viewpoint (1 = the first move; "never" = the walk follows the whole gold path, and a
 failure then is a stop beyond the goal); and, in a synthetic world (``world.json``), whether the episode
-ends in the goal's room. Prints the fractions.
+ends in the goal's room, and whether the view of the gold first move from the start shows an object of
+another room (the only cue of where an exit is that a view carries), with the first move's accuracy in each
+case. Prints the fractions.
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ def main() -> int:
     world = json.loads((root / "world.json").read_text()) if (root / "world.json").is_file() else None
     counts = collections.Counter()
     departure = collections.Counter()
+    cue = collections.Counter()  # (gold first move's view shows another room, first move right)
     n = 0
     for rec in json.loads(results_path.read_text()):
         ep = episodes.get(rec["instr_id"])
@@ -72,6 +75,8 @@ def main() -> int:
             counts["fail_goal_room" if room[walk[-1]] == room[ep.path[-1]] else "fail_other_room"] += not ok
         d = first_departure(walk, list(ep.path))
         departure[(bool(ok), "never" if d is None else min(d, 6))] += 1
+        if world is not None and len(ep.path) > 1:
+            cue[(shows_another_room(root, world, scan, ep.scan, ep.path[0], ep.path[1]), d != 1)] += 1
     fails = n - counts["success"]
     print(f"{args.run} on {args.split}: {n} episodes, SR {counts['success'] / n:.3f}")
     if world is not None:
@@ -82,7 +87,27 @@ def main() -> int:
     for d in (1, 2, 3, 4, 5, 6, "never"):
         label = "6 or later" if d == 6 else str(d)
         print(f"| {label} | {departure[(False, d)] / max(1, fails):.3f} | {departure[(True, d)] / max(1, wins):.3f} |")
+    if cue:
+        print(f"\nfirst move right: {(cue[(True, True)] + cue[(False, True)]) / sum(cue.values()):.3f}")
+    for seen in (True, False):
+        m = cue[(seen, True)] + cue[(seen, False)]
+        if m:
+            print(f"  where the gold first move's view {'shows' if seen else 'shows nothing of'} another room "
+                  f"({m} episodes): right {cue[(seen, True)] / m:.3f}")
     return 0
+
+
+def shows_another_room(root: Path, world: dict, scan, scan_name: str, start: str, step: str) -> bool:
+    """Whether the view from ``start`` towards its neighbour ``step`` (the view index of that edge) shows an
+    object of a room other than the start's, by the synthetic world's object files and ``world.json``."""
+    i = scan.index[start]
+    lo, hi = scan.nbr_ptr[i], scan.nbr_ptr[i + 1]
+    k = [scan.viewpoint_ids[j] for j in scan.nbr_idx[lo:hi]].index(step)
+    view = int(scan.nbr_view[lo + k])
+    rooms = {o["id"]: o["room"] for o in world["scans"][scan_name]["objects"]}
+    here = world["scans"][scan_name]["viewpoint_room"][start]
+    objs = json.loads((root / "objects" / f"{scan_name}_{start}.json").read_text()).get(start, {})
+    return any(view in o["visible_pos"] and rooms.get(int(oid), here) != here for oid, o in objs.items())
 
 
 if __name__ == "__main__":

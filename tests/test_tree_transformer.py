@@ -506,6 +506,9 @@ def test_stop_veto_masks_stop_only_when_acting_and_the_on_track_head_says_lost()
         assert bool(torch.isinf(out.logits[0, stop]).all()) == vetoed, (thr, p_on)
         assert torch.equal(out.logits, fast.logits)  # the acting path (only_logits) vetoes the same way
         assert torch.equal(out.logits[0, ~stop], base.logits[0, ~stop])  # the other candidates are untouched
+        with torch.no_grad():  # re-evaluation (the learner, the SAC target) reads the policy's own logits
+            again = m.evaluate(language(m), x.map(lambda t: t[:, None]), torch.ones((1, 1), dtype=torch.bool))
+        assert torch.allclose(again.logits[0, 0], base.logits[0], atol=1e-5)
         m.train()
         assert torch.equal(m.act(language(m), None, x).logits[0, stop], base.logits[0, stop])  # not while training
     # STOP stays when it is the only valid action

@@ -362,7 +362,11 @@ class TreeTransformer(Policy):
         exist = torch.cat([x.node_mask, x.cand_mask], dim=1)
         return self.visual_norm(tokens), allowed, exist, N
 
-    def act(self, language: Language, state, inputs: StepInputs, only_logits: bool = False) -> StepOutput:
+    def act(self, language: Language, state, inputs: StepInputs, only_logits: bool = False,
+            apply_veto: bool = True) -> StepOutput:
+        """One decision per row. ``apply_veto``: whether the config's ``stop_veto`` applies (it does when acting
+        in evaluation mode; :meth:`evaluate`, which the learner and the SAC target re-evaluate episodes with,
+        reads the policy's own logits)."""
         vis, vis_allowed, vis_exist, first = self._visual_tokens(inputs)
         txt, txt_mask = language.tokens, language.mask
         Lt, M = txt.shape[1], vis.shape[1]
@@ -391,7 +395,7 @@ class TreeTransformer(Policy):
         cand = vis[:, first:]
         fused = cls[:, None, :] * cand
         logits = masked_logits(self.score(fused).squeeze(-1), inputs.cand_mask)
-        veto = self.config.stop_veto and not self.training
+        veto = apply_veto and self.config.stop_veto and not self.training
         aux = {} if self.track_head is None or (only_logits and not veto) else {"on_track": self.track_head(cls).squeeze(-1)}
         if veto:
             lost = (torch.sigmoid(aux["on_track"]) < self.config.stop_veto) & (inputs.cand_mask & ~inputs.stop_mask).any(-1)
@@ -422,7 +426,7 @@ class TreeTransformer(Policy):
         parts = []
         for group in torch.tensor_split(order, min(EVAL_GROUPS, len(order))):
             out = self.act(language.select(torch.div(group, T, rounding_mode="floor")), None,
-                           flat.select(group).trim())
+                           flat.select(group).trim(), apply_veto=False)
             pad = C - out.logits.shape[1]
             parts.append((F.pad(out.logits, (0, pad), value=float("-inf")), out.value,
                           F.pad(out.q1, (0, pad)), F.pad(out.q2, (0, pad)), out.aux.get("on_track", out.value)))
