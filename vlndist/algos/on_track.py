@@ -58,7 +58,7 @@ def on_track_loss(logits: torch.Tensor, targets: torch.Tensor, labelled: torch.T
     check_shapes(targets=(targets, logits.shape), labelled=(labelled, logits.shape))
     labelled = labelled.bool()
     bce = F.binary_cross_entropy_with_logits(logits, targets.to(logits.dtype), reduction="none")
-    loss = masked_mean(bce.masked_fill(~labelled, 0.0), labelled)
+    loss = masked_mean(bce, labelled)
     with torch.no_grad():
         accuracy = masked_mean(((logits > 0).to(targets.dtype) == targets).float(), labelled)
         on_fraction = masked_mean(targets.float(), labelled)

@@ -423,19 +423,20 @@ class TreeTransformer(Policy):
         C = mask.shape[1]
         size = flat.node_mask[rows].sum(1) + flat.cand_mask[rows].sum(1) + flat.history_mask[rows].sum(1)
         order = rows[torch.argsort(size, stable=True)]
-        parts = []
+        parts, track = [], []
         for group in torch.tensor_split(order, min(EVAL_GROUPS, len(order))):
             out = self.act(language.select(torch.div(group, T, rounding_mode="floor")), None,
                            flat.select(group).trim(), apply_veto=False)
             pad = C - out.logits.shape[1]
             parts.append((F.pad(out.logits, (0, pad), value=float("-inf")), out.value,
-                          F.pad(out.q1, (0, pad)), F.pad(out.q2, (0, pad)), out.aux.get("on_track", out.value)))
-        logits, value, q1, q2, track = (torch.cat(t) for t in zip(*parts))
+                          F.pad(out.q1, (0, pad)), F.pad(out.q2, (0, pad))))
+            track += [out.aux["on_track"]] if "on_track" in out.aux else []
+        logits, value, q1, q2 = (torch.cat(t) for t in zip(*parts))
 
         def full(t: torch.Tensor, fill: torch.Tensor) -> torch.Tensor:
             return fill.index_copy(0, order, t).reshape((B, T) + tuple(t.shape[1:]))
 
         zeros = q1.new_zeros(mask.shape)
-        aux = {} if self.track_head is None else {"on_track": full(track, track.new_zeros(B * T))}
+        aux = {"on_track": full(torch.cat(track), value.new_zeros(B * T))} if track else {}
         return StepOutput(full(logits, masked_logits(zeros, mask)), full(value, value.new_zeros(B * T)),
                           full(q1, zeros), full(q2, zeros), None, aux)

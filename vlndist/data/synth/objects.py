@@ -250,9 +250,9 @@ def stair_objects(room: Room, top: float, objs: list) -> None:
 
 def through_doorway(p: np.ndarray, c: np.ndarray, door) -> bool:
     """Whether the straight line from camera ``p`` to point ``c`` (both (3,), metres) passes through the opening
-    of ``door``: it crosses the door's wall line between the two sides, within the opening's half-width, and
-    both stand on the door's floor. Rooms are convex rectangles, so a line from a viewpoint to its own room's
-    doorway and on into the room behind meets no other wall."""
+    of ``door``: it crosses the door's wall line between the two sides, within the opening's half-width (in
+    plan; the caller keeps to rooms of one floor). Rooms are convex rectangles, so a line from a viewpoint to
+    its own room's doorway and on into the room behind meets no other wall."""
     n = np.array(door.normal, dtype=np.float64)
     o = np.array(door.pos, dtype=np.float64)
     sp, sc = float((p[:2] - o) @ n), float((c[:2] - o) @ n)
