@@ -13,10 +13,15 @@
 # away, and the policy guessed exits it could not see (train SR 0.82 against 0.60 on new paths of the same
 # houses): one thread beside another run, val_unseen 0.608 (12 m) and 0.588 / 0.571 (8 m, seeds 0 / 1) against
 # 0.552 / 0.537 / 0.544 without (docs/RESULTS.md). The same houses, graphs and instructions as before.
+# Eighteenth session: the held-out splits have R2R's sizes, 11 val_unseen and 18 test houses (R2R: 11 and 18
+# scans; 61 train). With 4 the val_unseen mean was a draw of four houses, each between 0.48 and 0.82 SR for one
+# policy (120 instructions a house: standard deviation 0.09, so 0.045 on a 4-house mean). The first 4 are the old
+# val_unseen; train and val_seen are unchanged (docs/RESULTS.md, "Four houses were too few to measure").
 name: quickstart
 data: synthetic
 synthetic_seed: 0
-synthetic: {train_houses: 64, val_seen_paths_per_house: 2, doorway_sight_m: 12.0}
+synthetic: {train_houses: 64, val_seen_paths_per_house: 2, doorway_sight_m: 12.0, val_unseen_houses: 11,
+            test_houses: 18}
 train_split: train
 select_split: val_seen
 eval_splits: [val_seen, val_unseen]
@@ -30,9 +35,9 @@ batch_episodes: 32
 lr: 0.002
 weight_average: 0.998
 phases:
-  - {algo: bc, updates: 10000, beta0: 0.6}  # the 780 s budget ends it (about 2,600 updates on 2 idle cores)
+  - {algo: bc, updates: 10000, beta0: 0.6}  # the 750 s budget ends it (about 2,200 updates on 2 idle cores)
 eval_every: 400
 eval_limit: 192
 checkpoint_every: 500
-time_budget_s: 780
+time_budget_s: 750  # with set-up, world and the final table, the main job stays within 15 minutes
 seed: 0
