@@ -272,3 +272,58 @@ def test_ablation_cache_key_ignores_the_thread_count_only(tmp_path):
     assert ab.find_cached(tmp_path, ab.config_key(two), 0, "t2_all")["config"] == old
     assert ab.find_cached(tmp_path, ab.config_key(mixed), 0, "t2_all") is None
     assert ab.main(["--threads", "-1", "--tables-only"]) == 2
+
+
+def _per_house_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("per_house_mod", ROOT / "benchmarks" / "per_house.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_per_house_restores_the_synthetic_test_gold_and_scores_each_house(run, tmp_path):
+    from vlndist.data import DataDir
+
+    mod = _per_house_module()
+    world = Path(__import__("yaml").safe_load((run / "config.yaml").read_text())["data"])
+    before = (world / "annotations" / "R2R_test.json").read_bytes()
+    restored = DataDir(mod.with_test_gold(world, tmp_path))
+    gold = json.loads((world / "world.json").read_text())["episodes"]
+    eps = restored.episodes("test")
+    assert eps and all(e.distance is not None for e in eps)
+    assert all(list(e.path) == gold[str(e.path_id)]["path"] and len(e.path) > 1 for e in eps)
+    assert (world / "annotations" / "R2R_test.json").read_bytes() == before  # the world is not touched
+    # the script end to end: every test house gets a row, and the pooled SR is the episodes' mean
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "per_house.py"), str(run), "--split", "test"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    houses = {e.scan for e in eps}
+    rows = [ln for ln in proc.stdout.splitlines() if ln.startswith("| ") and ln.split(" | ")[0][2:] in houses]
+    assert len(rows) == len(houses) and f"{len(eps)} instructions in {len(houses)} houses" in proc.stdout
+    ns = [int(r.split(" | ")[1]) for r in rows]
+    srs = [float(r.split(" | ")[2].rstrip(" |")) for r in rows]
+    pooled = float(proc.stdout.split("\nSR ")[1].split(";")[0])
+    assert sum(ns) == len(eps) and pooled == pytest.approx(sum(n * s for n, s in zip(ns, srs)) / len(eps), abs=2e-3)
+
+
+def test_per_house_table_against_hand_values(tiny, tmp_path):
+    from vlndist.data import DataDir
+
+    mod = _per_house_module()
+
+    class Data:  # two houses: 3 of 4 and 1 of 2 episodes succeed
+        def episodes(self, split):
+            E = __import__("collections").namedtuple("E", "instr_id scan")
+            return [E(f"{i}_0", "h1" if i < 4 else "h2") for i in range(6)]
+
+    records = [{"instr_id": f"{i}_0", "sr": float(s)} for i, s in enumerate([1, 1, 0, 1, 1, 0])]
+    rows, summary = mod.house_table(Data(), "val_unseen", records)
+    assert rows == [("h1", 4, 0.75), ("h2", 2, 0.5)]
+    assert summary["sr"] == pytest.approx(4 / 6)
+    assert summary["house_sd"] == pytest.approx(0.25 / 2 ** 0.5)  # sd of (0.75, 0.5), n - 1 in the denominator
+    assert summary["se_of_mean"] == pytest.approx(0.125)
+    with pytest.raises(ValueError, match="world.json"):  # a real-format directory keeps no test gold
+        mod.with_test_gold(tiny, tmp_path)
+    assert DataDir(tiny).episodes("test")[0].distance is None
