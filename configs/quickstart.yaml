@@ -39,5 +39,5 @@ phases:
 eval_every: 400
 eval_limit: 192
 checkpoint_every: 500
-time_budget_s: 750  # with set-up, world and the final table, the main job stays within 15 minutes
+time_budget_s: 750  # the train command takes about 13 minutes with the world and the final table (1,704 episodes)
 seed: 0
