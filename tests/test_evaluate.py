@@ -4,6 +4,7 @@ benchmark's cache and resume (benchmarks/ablations.py --quick)."""
 
 from __future__ import annotations
 
+import collections
 import json
 import shutil
 import subprocess
@@ -11,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 from vlndist import evaluate
 from vlndist.metrics import STANDARD_KEYS
@@ -287,7 +289,7 @@ def test_per_house_restores_the_synthetic_test_gold_and_scores_each_house(run, t
     from vlndist.data import DataDir
 
     mod = _per_house_module()
-    world = Path(__import__("yaml").safe_load((run / "config.yaml").read_text())["data"])
+    world = Path(yaml.safe_load((run / "config.yaml").read_text())["data"])
     before = (world / "annotations" / "R2R_test.json").read_bytes()
     restored = DataDir(mod.with_test_gold(world, tmp_path))
     gold = json.loads((world / "world.json").read_text())["episodes"]
@@ -313,10 +315,11 @@ def test_per_house_table_against_hand_values(tiny, tmp_path):
 
     mod = _per_house_module()
 
+    Ep = collections.namedtuple("Ep", "instr_id scan")
+
     class Data:  # two houses: 3 of 4 and 1 of 2 episodes succeed
         def episodes(self, split):
-            E = __import__("collections").namedtuple("E", "instr_id scan")
-            return [E(f"{i}_0", "h1" if i < 4 else "h2") for i in range(6)]
+            return [Ep(f"{i}_0", "h1" if i < 4 else "h2") for i in range(6)]
 
     records = [{"instr_id": f"{i}_0", "sr": float(s)} for i, s in enumerate([1, 1, 0, 1, 1, 0])]
     rows, summary = mod.house_table(Data(), "val_unseen", records)
