@@ -1,4 +1,4 @@
-"""The Ray side of the actors: the plain classes (RolloutWorker, RecurrentReplay, evaluate_split) in their
+"""The Ray side of the actors: the plain classes (RolloutWorker, RecurrentReplay, the greedy runner) in their
 own processes (DESIGN principle 2: the same classes as local mode, wrapped, not rewritten).
 
 - :class:`RolloutActor`: one RolloutWorker. ``collect`` pulls the newest weights by reference only when
@@ -6,7 +6,7 @@ own processes (DESIGN principle 2: the same classes as local mode, wrapped, not 
   returns one :class:`Fragment` (id-only records and their per-episode metrics).
 - :class:`ReplayServer`: the recurrent replay. It restores its newest snapshot when Ray restarts it and
   reports, against the driver's own count of what it added, what the restart lost.
-- :class:`EvaluatorActor`: greedy evaluation of one split.
+- :class:`EvaluatorActor`: greedy evaluation of one split (:func:`vlndist.eval.runner.evaluate_split`).
 
 Every actor reports an ``incarnation`` (a token drawn when its process starts), so the driver notices a
 restart even when no call of its own failed (an actor killed while idle and restarted by Ray).
@@ -25,10 +25,12 @@ from pathlib import Path
 import ray
 import torch
 
+from vlndist.data.paths import cache_dir
+from vlndist.data.spec import DataSpec
+from vlndist.eval.runner import evaluate_split
 from vlndist.replay import RecurrentReplay
 
-from .evaluator import evaluate_split
-from .rollout import RolloutWorker
+from .rollout import RolloutWorker, WorkerSpec
 
 
 def rollout_actor_name(run_dir: Path | str, index: int) -> str:
@@ -41,24 +43,20 @@ def replay_actor_name(run_dir: Path | str) -> str:
     return f"vlndist:{Path(run_dir).name}:replay"
 
 
-def ensure_data(data_dir: str, config_data: str, synthetic_seed: int) -> str:
+def ensure_data(data_dir: str, spec: DataSpec) -> str:
     """The data directory on this node. A synthetic world missing here (another node than the driver's,
-    without shared storage) is generated again from its seed, under a file lock so that actors starting
+    without shared storage) is generated again from its spec, under a file lock so that actors starting
     together on one node generate it once."""
     path = Path(data_dir)
     if (path / "connectivity").is_dir():
         return str(path)
-    if config_data != "synthetic":
+    if spec.data != "synthetic":
         raise FileNotFoundError(f"data directory {path} (config key 'data') is missing on node "
                                 f"{os.uname().nodename}: put the data at the same absolute path on every node "
                                 "(shared storage) or set VLNDIST_R2R_DIR in the runtime env")
-    from learner.config import TrainConfig
-    from learner.local import resolve_data
-    from vlndist.data.paths import cache_dir
-
     with open(cache_dir() / ".synthetic.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        return str(resolve_data(TrainConfig(data="synthetic", synthetic_seed=synthetic_seed)))
+        return str(spec.resolve())
 
 
 @dataclass
@@ -79,21 +77,21 @@ class Fragment:
     meta: dict = field(default_factory=dict)
 
 
-def _worker_here(spec: dict, threads: int, data: tuple) -> RolloutWorker:
-    """The RolloutWorker of an actor process: its torch threads, and the data dir made present on this node."""
+def _worker_here(spec: WorkerSpec, threads: int, data: tuple | None) -> RolloutWorker:
+    """The RolloutWorker of an actor process: its torch threads, and the data dir made present on this node
+    (``data``: (the driver's data directory, the config's DataSpec); None: use the spec's as it is)."""
     torch.set_num_threads(threads)
-    spec = dict(spec)
-    if data[0]:
-        spec["data_dir"] = ensure_data(*data)
-    return RolloutWorker(**spec)
+    if data:
+        spec = spec.replace(data_dir=ensure_data(*data))
+    return RolloutWorker(spec)
 
 
 class RolloutActor:
-    """A :class:`RolloutWorker` in a Ray actor. ``spec`` holds the worker's keyword arguments."""
+    """A :class:`RolloutWorker` in a Ray actor, built from its :class:`WorkerSpec`."""
 
-    def __init__(self, spec: dict, threads: int = 1, data: tuple = ("", "synthetic", 0)):
+    def __init__(self, spec: WorkerSpec, threads: int = 1, data: tuple | None = None):
         self.worker = _worker_here(spec, threads, data)
-        self.index = spec.get("worker_id", 0)
+        self.index = spec.worker_id
         self.incarnation = uuid.uuid4().hex[:12]
         self.calls = 0
 
@@ -120,13 +118,14 @@ class RolloutActor:
 class EvaluatorActor:
     """Greedy evaluation of one split (:func:`evaluate_split`) with published weights."""
 
-    def __init__(self, spec: dict, threads: int = 1, data: tuple = ("", "synthetic", 0)):
+    def __init__(self, spec: WorkerSpec, threads: int = 1, data: tuple | None = None):
         self.worker = _worker_here(spec, threads, data)
 
-    def evaluate(self, version: int, weights: list) -> tuple[dict, dict]:
-        """(summary, instr_id -> trajectory); ``weights`` is ``[ObjectRef]`` of a state dict."""
+    def evaluate(self, version: int, weights: list, limit: int = 0) -> tuple[dict, dict]:
+        """(summary, instr_id -> trajectory) of the first ``limit`` instructions (0: all); ``weights`` is
+        ``[ObjectRef]`` of a state dict."""
         self.worker.set_weights(ray.get(weights[0]), version)
-        return evaluate_split(self.worker)
+        return evaluate_split(self.worker, limit)
 
 
 class ReplayServer:
@@ -196,12 +195,14 @@ class ReplayServer:
 # --- the ray.remote wrappers ------------------------------------------------------------------------------
 # max_restarts=-1: Ray restarts a dead actor as often as needed; the driver counts restarts and stops the run
 # past the config's max_worker_failures (a cap that belongs to the run, not to one actor).
-def make_rollout_actor(spec: dict, *, cpus: float, threads: int, data: tuple, name: str | None = None):
+def make_rollout_actor(spec: WorkerSpec, *, cpus: float, threads: int, data: tuple | None = None,
+                       name: str | None = None):
     cls = ray.remote(RolloutActor)
     return cls.options(num_cpus=cpus, max_restarts=-1, max_task_retries=0, name=name).remote(spec, threads, data)
 
 
-def make_evaluator_actor(spec: dict, *, cpus: float, threads: int, data: tuple, name: str | None = None):
+def make_evaluator_actor(spec: WorkerSpec, *, cpus: float, threads: int, data: tuple | None = None,
+                         name: str | None = None):
     cls = ray.remote(EvaluatorActor)
     # an evaluation is idempotent: Ray re-runs it on a restarted actor
     return cls.options(num_cpus=cpus, max_restarts=-1, max_task_retries=2, name=name).remote(spec, threads, data)

@@ -7,6 +7,7 @@ its episode starts, and kept in a fixed-width cache.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,20 +52,61 @@ def merge_rows(old, new, rows: torch.Tensor):
     raise TypeError(f"cannot merge recurrent state of type {type(old).__name__}")
 
 
+@dataclass(frozen=True)
+class WorkerSpec:
+    """Everything a :class:`RolloutWorker` is built from, made once per run (:meth:`from_config`) and
+    varied per use (:meth:`replace`: an evaluator's split, batch, env options and seed). Small and
+    picklable: a Ray actor receives it as its one argument (the vocabulary is a few thousand words).
+
+    ``split``: a split name, or a list of :class:`~vlndist.data.Episode` to run; ``features``: the
+    FeatureStore back-end (``objects``) and ``feature_options`` its options; ``ablate``: ``none``,
+    ``language`` (instructions replaced by padding) or ``vision`` (features replaced by zeros)."""
+
+    data_dir: str
+    split: object
+    batch_size: int
+    env_config: EnvConfig
+    model: str
+    model_config: dict
+    vocab: object
+    feature_options: dict = field(default_factory=dict)
+    seed: int = 0
+    worker_id: int = 0
+    ablate: str = "none"
+    features: str = "objects"
+
+    def __post_init__(self):
+        if self.ablate not in ABLATIONS:
+            raise ValueError(f"ablate={self.ablate!r} is invalid: expected one of {', '.join(ABLATIONS)}")
+
+    @classmethod
+    def from_config(cls, config, data_dir, vocab, feature_options: dict) -> "WorkerSpec":
+        """The rollout workers' spec of a training config (its train split, ``envs`` envs, shuffled episodes)."""
+        return cls(str(data_dir), config.train_split, config.envs, config.env_config.replace(shuffle=True),
+                   config.model, config.model_config, vocab, feature_options, seed=config.seed, ablate=config.ablate)
+
+    def replace(self, **changes) -> "WorkerSpec":
+        return dataclasses.replace(self, **changes)
+
+    def evaluator(self, split, batch_size: int = 64, seed: int | None = None) -> "WorkerSpec":
+        """The spec of a greedy evaluator of ``split``: every instruction once, in order, with full metrics."""
+        return self.replace(split=split, batch_size=batch_size, seed=self.seed + 1 if seed is None else seed,
+                            env_config=self.env_config.replace(full_metrics=True, shuffle=False), worker_id=0)
+
+
 class RolloutWorker:
-    def __init__(self, data_dir, split: str, batch_size: int, env_config: EnvConfig, model: str, model_config: dict,
-                 vocab, feature_options: dict | None = None, seed: int = 0, worker_id: int = 0, ablate: str = "none"):
-        self.data = DataDir(data_dir)
-        self.vocab = vocab
-        self.env = BatchEnv(self.data, split, batch_size, env_config.replace(seed=seed), vocab=vocab)
-        self.features = FeatureStore.open(self.data.root, "objects", **(feature_options or {}))
-        if ablate not in ABLATIONS:
-            raise ValueError(f"ablate={ablate!r} is invalid: expected one of {', '.join(ABLATIONS)}")
-        if ablate == "language":
+    def __init__(self, spec: WorkerSpec):
+        self.spec = spec
+        self.data = DataDir(spec.data_dir)
+        self.vocab = vocab = spec.vocab
+        self.env = BatchEnv(self.data, spec.split, spec.batch_size, spec.env_config.replace(seed=spec.seed), vocab=vocab)
+        self.features = FeatureStore.open(self.data.root, spec.features, **(spec.feature_options or {}))
+        if spec.ablate == "language":
             self.env.blank_instructions()
-        self.inputs = InputBuilder(self.env.world, self.features, zero_features=ablate == "vision")
-        self.policy = build_policy(model, model_config, len(vocab), self.features.dim).eval()
+        self.inputs = InputBuilder(self.env.world, self.features, zero_features=spec.ablate == "vision")
+        self.policy = build_policy(spec.model, spec.model_config, len(vocab), self.features.dim).eval()
         self.version = -1
+        seed, worker_id = spec.seed, spec.worker_id
         self.rng = np.random.default_rng([seed, worker_id])
         self.torch_rng = torch.Generator().manual_seed(int(self.rng.integers(2**62)))
         self.worker_id = worker_id

@@ -15,11 +15,13 @@ from pathlib import Path
 
 import yaml
 
-from vlndist.algos.dagger import DAggerConfig
+from vlndist.algos import registry as algo_registry
 from vlndist.data.features import ROOM_PREFIX, WEIGHTING
+from vlndist.data.spec import DataSpec, FeatureSpec
 from vlndist.env.config import EnvConfig
 
-ALGOS = ("bc", "dagger", "reinforce", "sac")
+# Phase fields an algorithm reads when it lists them in its phase_options (vlndist.algos.base.Algorithm)
+ALGORITHM_OPTIONS = ("beta0", "beta_min", "il_weight", "critic_warmup", "label_smoothing")
 LR_SCHEDULES = ("constant", "cosine")
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
@@ -54,8 +56,8 @@ class Phase:
     label_smoothing: float = 0.0
 
     def __post_init__(self):
-        if self.algo not in ALGOS:
-            raise ValueError(f"phase algo={self.algo!r} is invalid: expected one of {', '.join(ALGOS)}")
+        if self.algo not in algo_registry.names():
+            raise ValueError(f"phase algo={self.algo!r} is invalid: expected one of {', '.join(algo_registry.names())}")
         if not isinstance(self.updates, int) or self.updates < 0:
             raise ValueError(f"phase updates={self.updates!r} is invalid: expected an int >= 0")
         if isinstance(self.lr, bool) or not isinstance(self.lr, (int, float)) or not 0 <= self.lr < 1:
@@ -70,23 +72,23 @@ class Phase:
         w = self.il_weight
         if isinstance(w, bool) or not isinstance(w, (int, float)) or not (w >= 0 and w < float("inf")):
             raise ValueError(f"phase il_weight={self.il_weight!r} is invalid: expected a finite number >= 0")
-        if self.algo == "bc" and self.beta_min != 0.0:
-            raise ValueError(f"phase beta_min={self.beta_min!r} is invalid for algo='bc': a bc phase keeps beta0 "
-                             "throughout (beta_min is DAgger's floor)")
         if not isinstance(self.critic_warmup, int) or isinstance(self.critic_warmup, bool) or self.critic_warmup < 0:
             raise ValueError(f"phase critic_warmup={self.critic_warmup!r} is invalid: expected an int >= 0")
-        if self.critic_warmup and self.algo != "sac":
-            raise ValueError(f"phase critic_warmup={self.critic_warmup!r} is invalid for algo={self.algo!r}: only a "
-                             "sac phase has critics to warm up")
         eps = self.label_smoothing
         if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0 <= eps < 1:
             raise ValueError(f"phase label_smoothing={eps!r} is invalid: expected a number in [0, 1)")
-        if eps and self.algo not in ("bc", "dagger"):
-            raise ValueError(f"phase label_smoothing={eps!r} is invalid for algo={self.algo!r}: it smooths the "
-                             "imitation labels of bc and dagger")
-        if self.il_weight and self.algo not in ("reinforce", "sac"):
-            raise ValueError(f"phase il_weight={self.il_weight!r} is invalid for algo={self.algo!r}: the imitation "
-                             "term mixes into the RL algorithms (reinforce, sac); bc and dagger are imitation already")
+        # an option the phase's algorithm does not read is a mistake, not a no-op
+        defaults = {f.name: f.default for f in fields(Phase)}
+        for name in ALGORITHM_OPTIONS:
+            if getattr(self, name) != defaults[name] and name not in self.algorithm.phase_options:
+                readers = [n for n in algo_registry.names() if name in algo_registry.algorithm(n).phase_options]
+                raise ValueError(f"phase {name}={getattr(self, name)!r} is invalid for algo={self.algo!r}: only "
+                                 f"{', '.join(readers) or 'no algorithm'} read{'s' if len(readers) == 1 else ''} it")
+
+    @property
+    def algorithm(self):
+        """The phase's algorithm class (:mod:`vlndist.algos.registry`)."""
+        return algo_registry.algorithm(self.algo)
 
     def learning_rate(self, update: int, base: float) -> float:
         """The policy's learning rate at this phase's ``update`` (0-based): the phase's ``lr`` (or ``base``,
@@ -97,23 +99,12 @@ class Phase:
         return lr
 
     def learner_options(self, update: int) -> dict:
-        """What ``Learner.update`` needs from this phase at its ``update`` (0-based), the same for both drivers:
-        the imitation weight and the label smoothing; for sac, ``sync_target`` at the phase's first update (the
-        target critics start as a copy of the policy being fine-tuned, not of whatever they were when the
-        previous phases began) and ``critic_only`` during the critic warm-up."""
-        sac = self.algo == "sac"
-        return {"il_weight": self.il_weight, "label_smoothing": float(self.label_smoothing),
-                "sync_target": sac and update == 0,
-                "critic_only": sac and update < self.critic_warmup}
+        """The update options of the phase's algorithm at its ``update`` (0-based), the same in every mode."""
+        return self.algorithm.options(self, update)
 
     def rollout_beta(self, update: int) -> float:
-        """The rollouts' probability of the teacher's action at this phase's ``update`` (0-based): DAgger's
-        linear schedule from beta0 to beta_min over the phase; a bc phase's beta0 throughout (below 1: noise
-        injection); 0 for the RL algorithms, whose rollouts sample the policy and ignore it."""
-        if self.algo == "dagger":
-            return DAggerConfig(beta0=self.beta0, beta_min=self.beta_min, schedule="linear",
-                                decay_iterations=max(1, self.updates)).beta_at(update)
-        return float(self.beta0) if self.algo == "bc" else 0.0
+        """The rollouts' probability of the teacher's action at this phase's ``update`` (0-based)."""
+        return self.algorithm.rollout_beta(self, update)
 
 
 def check_weight_average(value, what: str = "weight_average") -> float:
@@ -252,6 +243,16 @@ class TrainConfig:
     @property
     def env_config(self) -> EnvConfig:
         return EnvConfig.from_kwargs(**self.env)
+
+    @property
+    def data_spec(self) -> DataSpec:
+        """Where the config's data is (``data``, ``synthetic_seed``, ``synthetic``)."""
+        return DataSpec(self.data, self.synthetic_seed, dict(self.synthetic))
+
+    @property
+    def feature_spec(self) -> FeatureSpec:
+        """How observations become features (the ``feature_*`` keys)."""
+        return FeatureSpec(self.feature_dim, self.feature_vocab, self.feature_room_prefix, self.feature_weighting)
 
     def to_dict(self) -> dict:
         d = asdict(self)

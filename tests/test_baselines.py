@@ -9,7 +9,7 @@ import pytest
 from vlndist import metrics
 from vlndist.baselines import make_agent, parse_instruction, run_agent
 from vlndist.data import DataDir
-from vlndist.evaluation import episode_record
+from vlndist.eval.scoring import episode_record
 
 
 def score(data, split, agent):

@@ -184,13 +184,15 @@ def test_truncation_ends_the_episode_where_it_stands(comb):
     _, r1, done1, _ = env.step(np.array([choose(env, "b")]))
     assert not done1[0]
     _, r2, done2, fin = env.step(np.array([choose(env, "c")]))
-    assert done2[0] and r2[0] == pytest.approx(2.0 + 0.0)  # the move's reward + terminal 0 (NE 4 m)
+    assert done2[0] and env.truncated[0] and r2[0] == pytest.approx(2.0)  # the move's reward alone (NE 4 m)
     m = fin.records()[0]["metrics"]
     assert m["ne"] == pytest.approx(4.0) and m["sr"] == 0 and m["steps"] == 2
     env = make(comb, action_space="panoramic", reward="distance", max_steps=3)
     walk(env, "b", "c")
     _, r3, done3, fin = env.step(np.array([choose(env, "d")]))
-    assert done3[0] and r3[0] == pytest.approx(2.0 + 1.0)  # NE 2 m < 3: success where it stands
+    # NE 2 m < 3: a success where it stands, scored as one, but truncated: no terminal reward (a learner
+    # bootstraps from the state's value instead)
+    assert done3[0] and env.truncated[0] and r3[0] == pytest.approx(2.0) and fin.records()[0]["metrics"]["sr"] == 1
 
 
 def test_teacher_and_dagger_labels(comb):

@@ -1,10 +1,10 @@
 """``vlndist eval`` on a tiny trained run: the files it writes, that eval-file scores its results.json to its
-metrics.json, the pictures, the forced-error protocol, MLflow logging, bad inputs; and the ablation
-benchmark's cache and resume (benchmarks/ablations.py --quick)."""
+metrics.json, the pictures, the forced-error protocol, MLflow logging, bad inputs, --per-house and
+--failure-modes (with the synthetic test split's gold); and the ablation benchmark's cache and resume
+(benchmarks/ablations.py --quick)."""
 
 from __future__ import annotations
 
-import collections
 import json
 import shutil
 import subprocess
@@ -14,12 +14,19 @@ from pathlib import Path
 import pytest
 import yaml
 
-from vlndist import evaluate
-from vlndist.metrics import STANDARD_KEYS
+from vlndist import cli
+from vlndist.eval import command as evaluate
+from vlndist.eval.report import pick_episodes
+from vlndist.metrics import ANALYSIS_KEYS, STANDARD_KEYS
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
 LIMIT = 48  # instructions per evaluation: enough for every metric, quick on two cores
+
+
+def eval_main(argv: list[str]) -> int:
+    """``vlndist eval ARGV``, with the command line's error handling."""
+    return cli.main(["eval", *argv])
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +48,7 @@ def evaluated(run, tmp_path_factory) -> tuple[Path, str]:
     out = tmp_path_factory.mktemp("eval-out") / "plain"
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        rc = evaluate.main(["--checkpoint", str(run), "--split", "val_seen", "--limit", str(LIMIT), "--sweep",
+        rc = eval_main(["--checkpoint", str(run), "--split", "val_seen", "--limit", str(LIMIT), "--sweep",
                             "--sweep-limit", "16", "--out", str(out)])
     assert rc == 0
     return out, buf.getvalue()
@@ -62,7 +69,7 @@ def test_eval_writes_table_and_files(evaluated):
         assert (out / name).is_file(), name
     m = json.loads((out / "metrics.json").read_text())
     assert m["n"] == LIMIT
-    for k in STANDARD_KEYS + evaluate.ANALYSIS_KEYS:
+    for k in STANDARD_KEYS + ANALYSIS_KEYS:
         assert k in m, k
     assert 0.0 <= m["sr"] <= 1.0 and m["tl"] > 0
     results = json.loads((out / "results.json").read_text())
@@ -121,7 +128,7 @@ def test_pictures_and_metrics_logged_to_the_run(evaluated, run):
 def test_forced_errors_change_the_protocol(run, evaluated, tmp_path):
     plain, _ = evaluated
     out = tmp_path / "fe2"
-    assert evaluate.main(["--checkpoint", str(run), "--split", "val_seen", "--limit", str(LIMIT),
+    assert eval_main(["--checkpoint", str(run), "--split", "val_seen", "--limit", str(LIMIT),
                           "--forced-errors", "2", "--pictures", "0", "--out", str(out)]) == 0
     walks = {r["instr_id"]: r["trajectory"] for r in json.loads((out / "results.json").read_text())}
     base = {r["instr_id"]: r["trajectory"] for r in json.loads((plain / "results.json").read_text())}
@@ -138,7 +145,7 @@ def test_forced_errors_change_the_protocol(run, evaluated, tmp_path):
 
 def test_no_forced_return_and_panoramic_space(run, tmp_path):
     out = tmp_path / "noret"
-    assert evaluate.main(["--checkpoint", str(run), "--split", "val_seen", "--limit", "8", "--forced-errors", "1",
+    assert eval_main(["--checkpoint", str(run), "--split", "val_seen", "--limit", "8", "--forced-errors", "1",
                           "--no-forced-return", "--action-space", "panoramic", "--pictures", "1",
                           "--out", str(out)]) == 0
     info = json.loads((out / "eval.json").read_text())
@@ -157,7 +164,7 @@ def test_model_uri_with_data(run, tmp_path):
 
     data_dir = yaml.safe_load((run / "config.yaml").read_text())["data"]
     out = tmp_path / "uri-out"
-    assert evaluate.main(["--model-uri", model.as_uri(), "--data", data_dir, "--split", "val_seen", "--limit", "8",
+    assert eval_main(["--model-uri", model.as_uri(), "--data", data_dir, "--split", "val_seen", "--limit", "8",
                           "--pictures", "1", "--out", str(out)]) == 0
     assert json.loads((out / "metrics.json").read_text())["n"] == 8
     assert len(list(out.glob("episode-*.png"))) == 1
@@ -165,7 +172,7 @@ def test_model_uri_with_data(run, tmp_path):
 
 def test_bad_inputs_give_clear_errors(run, tmp_path, capsys):
     def err(argv):
-        assert evaluate.main(argv) == 2
+        assert eval_main(argv) == 2
         return capsys.readouterr().err
 
     assert "no such run directory" in err(["--checkpoint", str(tmp_path / "nope"), "--split", "val_seen"])
@@ -179,7 +186,7 @@ def test_bad_inputs_give_clear_errors(run, tmp_path, capsys):
     empty.mkdir()
     assert "no saved policy" in err(["--checkpoint", str(empty), "--split", "val_seen"])
     with pytest.raises(SystemExit):  # argparse: a negative K is refused with a usage message
-        evaluate.main(["--checkpoint", str(run), "--split", "val_seen", "--forced-errors", "-1"])
+        eval_main(["--checkpoint", str(run), "--split", "val_seen", "--forced-errors", "-1"])
     assert "expected an int >= 0" in capsys.readouterr().err
 
 
@@ -198,7 +205,7 @@ def test_eval_parser_wires_into_a_cli():
 def test_pick_episodes_prefers_backtracks():
     recs = [{"instr_id": f"{i}_0", "backtracks": b, "sr": s} for i, (b, s) in enumerate([(0, 1.0), (3, 0.0),
                                                                                           (1, 0.0), (0, 0.0)])]
-    chosen = [r["instr_id"] for r in evaluate.pick_episodes(recs, 3)]
+    chosen = [r["instr_id"] for r in pick_episodes(recs, 3)]
     assert chosen[0] == "1_0" and "0_0" in chosen and len(set(chosen)) == 3
 
 
@@ -276,57 +283,73 @@ def test_ablation_cache_key_ignores_the_thread_count_only(tmp_path):
     assert ab.main(["--threads", "-1", "--tables-only"]) == 2
 
 
-def _per_house_module():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("per_house_mod", ROOT / "benchmarks" / "per_house.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_per_house_restores_the_synthetic_test_gold_and_scores_each_house(run, tmp_path):
+# --- the analyses: --per-house and --failure-modes -----------------------------------------------------------
+def test_per_house_and_failure_modes_on_the_synthetic_test_split(run, tiny, tmp_path, capsys):
+    """``--split test`` on a synthetic world: the gold paths come from world.json (the world untouched), every
+    test house gets a row, and both analyses agree with the evaluation's own metrics; real data's test split
+    (no world.json) is refused."""
     from vlndist.data import DataDir
+    from vlndist.eval.analysis import with_test_gold
+    from vlndist.eval.scoring import parse_results, score_results
 
-    mod = _per_house_module()
     world = Path(yaml.safe_load((run / "config.yaml").read_text())["data"])
     before = (world / "annotations" / "R2R_test.json").read_bytes()
-    restored = DataDir(mod.with_test_gold(world, tmp_path))
-    gold = json.loads((world / "world.json").read_text())["episodes"]
-    eps = restored.episodes("test")
-    assert eps and all(e.distance is not None for e in eps)
-    assert all(list(e.path) == gold[str(e.path_id)]["path"] and len(e.path) > 1 for e in eps)
-    assert (world / "annotations" / "R2R_test.json").read_bytes() == before  # the world is not touched
-    # the script end to end: every test house gets a row, and the pooled SR is the episodes' mean
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "per_house.py"), str(run), "--split", "test"],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    houses = {e.scan for e in eps}
-    rows = [ln for ln in proc.stdout.splitlines() if ln.startswith("| ") and ln.split(" | ")[0][2:] in houses]
-    assert len(rows) == len(houses) and f"{len(eps)} instructions in {len(houses)} houses" in proc.stdout
-    ns = [int(r.split(" | ")[1]) for r in rows]
-    srs = [float(r.split(" | ")[2].rstrip(" |")) for r in rows]
-    pooled = float(proc.stdout.split("\nSR ")[1].split(";")[0])
-    assert sum(ns) == len(eps) and pooled == pytest.approx(sum(n * s for n, s in zip(ns, srs)) / len(eps), abs=2e-3)
+    test = DataDir(world).episodes("test")
+    assert test and all(e.distance is None for e in test)  # the R2R test format: no gold in the annotations
+    out = tmp_path / "test"
+    assert eval_main(["--checkpoint", str(run), "--split", "test", "--per-house", "--failure-modes",
+                      "--pictures", "0", "--out", str(out)]) == 0
+    stdout = capsys.readouterr().out
+    assert (world / "annotations" / "R2R_test.json").read_bytes() == before
+    assert "gold paths from world.json" in stdout and json.loads((out / "eval.json").read_text())[
+        "test_gold_from_world"] is True
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["n"] == len(test)
+    # results.json scored on the restored gold gives metrics.json: the evaluation used world.json's paths
+    gold = DataDir(with_test_gold(world, tmp_path / "gold"))
+    summary, _ = score_results(gold, "test", parse_results((out / "results.json").read_bytes(), "results"))
+    assert summary["sr"] == pytest.approx(m["sr"]) and summary["ne"] == pytest.approx(m["ne"])
+
+    houses = {e.scan for e in test}
+    ph = json.loads((out / "per_house.json").read_text())
+    assert {r["scan"] for r in ph["houses"]} == houses and ph["n_houses"] == len(houses) > 1
+    assert sum(r["n"] for r in ph["houses"]) == ph["n"] == len(test)
+    assert ph["sr"] == pytest.approx(m["sr"])
+    assert ph["sr"] == pytest.approx(sum(r["n"] * r["sr"] for r in ph["houses"]) / len(test))
+    assert ph["se_of_mean"] == pytest.approx(ph["house_sd"] / len(houses) ** 0.5)
+    # the printed table: one row per house with the JSON's figures
+    rows = [ln for ln in stdout.splitlines() if ln.startswith("| ") and ln.split(" | ")[0][2:] in houses]
+    assert len(rows) == len(houses) and f"{len(test)} instructions in {len(houses)} houses" in stdout
+    assert [int(r.split(" | ")[1]) for r in rows] == [r["n"] for r in ph["houses"]]
+    assert f"\nSR {ph['sr']:.3f}; a house's SR: SD {ph['house_sd']:.3f}" in stdout
+
+    fm = json.loads((out / "failure_modes.json").read_text())
+    assert fm["n"] == len(test) and fm["sr"] == pytest.approx(m["sr"])
+    dep = fm["first_departure"]
+    assert sum(b["failures"] for b in dep.values()) == fm["failures"] == round(len(test) * (1 - m["sr"]))
+    assert sum(b["successes"] for b in dep.values()) == len(test) - fm["failures"]
+    assert fm["fail_goal_room"] + fm["fail_other_room"] == pytest.approx(1 - m["sr"])
+    move = fm["first_move"]  # every gold path has a first move; it is right unless the walk leaves at move 1
+    assert move["episodes"] == len(test)
+    assert move["view_shows_another_room"]["episodes"] + move["view_shows_no_other_room"]["episodes"] == len(test)
+    assert move["right"] == pytest.approx(1 - (dep["1"]["failures"] + dep["1"]["successes"]) / len(test))
+    assert "| first move off the gold path |" in stdout and f"first move right: {move['right']:.3f}" in stdout
+
+    # real data keeps no test gold: refused before any work, nothing written
+    refused = tmp_path / "refused"
+    assert eval_main(["--checkpoint", str(run), "--data", str(tiny), "--split", "test", "--per-house",
+                      "--out", str(refused)]) == 2
+    assert "no gold paths" in capsys.readouterr().err and not refused.exists()
 
 
-def test_per_house_table_against_hand_values(tiny, tmp_path):
-    from vlndist.data import DataDir
-
-    mod = _per_house_module()
-
-    Ep = collections.namedtuple("Ep", "instr_id scan")
-
-    class Data:  # two houses: 3 of 4 and 1 of 2 episodes succeed
-        def episodes(self, split):
-            return [Ep(f"{i}_0", "h1" if i < 4 else "h2") for i in range(6)]
-
-    records = [{"instr_id": f"{i}_0", "sr": float(s)} for i, s in enumerate([1, 1, 0, 1, 1, 0])]
-    rows, summary = mod.house_table(Data(), "val_unseen", records)
-    assert rows == [("h1", 4, 0.75), ("h2", 2, 0.5)]
-    assert summary["sr"] == pytest.approx(4 / 6)
-    assert summary["house_sd"] == pytest.approx(0.25 / 2 ** 0.5)  # sd of (0.75, 0.5), n - 1 in the denominator
-    assert summary["se_of_mean"] == pytest.approx(0.125)
-    with pytest.raises(ValueError, match="world.json"):  # a real-format directory keeps no test gold
-        mod.with_test_gold(tiny, tmp_path)
-    assert DataDir(tiny).episodes("test")[0].distance is None
+def test_per_house_on_a_limited_split(run, tmp_path, capsys):
+    """--per-house with --limit: the table covers the instructions scored, not the whole split."""
+    out = tmp_path / "vs"
+    assert eval_main(["--checkpoint", str(run), "--split", "val_seen", "--limit", "16", "--per-house",
+                      "--pictures", "0", "--out", str(out)]) == 0
+    ph = json.loads((out / "per_house.json").read_text())
+    m = json.loads((out / "metrics.json").read_text())
+    assert ph["n"] == m["n"] == 16 and ph["sr"] == pytest.approx(m["sr"])
+    assert not (out / "failure_modes.json").exists()  # only the analyses asked for
+    assert json.loads((out / "eval.json").read_text())["analyses"] == ["per_house"]
+    assert "per house (val_seen): 16 instructions" in capsys.readouterr().out

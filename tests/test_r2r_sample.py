@@ -167,16 +167,15 @@ def test_r2r_configs_read_the_sample_through_data_r2r(r2r, monkeypatch):
     from pathlib import Path
 
     from learner.config import load_config
-    from learner.local import resolve_data
 
     root = Path(__file__).resolve().parents[1] / "configs"
     monkeypatch.setenv("VLNDIST_R2R_DIR", str(r2r))
     for name in ("r2r_tree_reinforce", "r2r_avast_reinforce", "r2r_seq2seq_bc"):
         config = load_config(root / f"{name}.yaml", [])
-        assert resolve_data(config) == r2r.resolve()
+        assert config.data_spec.resolve() == r2r.resolve()
         assert config.train_split == "train_rest" and "dev_unseen" in config.eval_splits
-        data = DataDir(resolve_data(config))
+        data = DataDir(config.data_spec.resolve())
         assert {e.scan for e in data.episodes("dev_unseen")}.isdisjoint({e.scan for e in data.episodes("train_rest")})
     monkeypatch.setenv("VLNDIST_R2R_DIR", str(r2r / "nowhere"))
     with pytest.raises(FileNotFoundError, match="VLNDIST_R2R_DIR"):
-        resolve_data(load_config(root / "r2r_tree_reinforce.yaml", []))
+        load_config(root / "r2r_tree_reinforce.yaml", []).data_spec.resolve()

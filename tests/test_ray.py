@@ -21,7 +21,9 @@ ray = pytest.importorskip("ray")
 
 from actors.remote import make_replay_server, rollout_actor_name  # noqa: E402
 from learner.config import load_config  # noqa: E402
-from learner.distributed import RemoteReplay, WorkerFailures, train_distributed  # noqa: E402
+from actors.pool import WorkerFailures  # noqa: E402
+from actors.replay_client import RemoteReplay  # noqa: E402
+from learner.distributed import train_distributed  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 # a handful of updates of each on-policy algorithm, small actors so that 2 workers + 1 evaluator fit 2 CPUs
@@ -137,21 +139,20 @@ def test_run_stops_past_max_worker_failures(local_ray, tmp_path):
 
 
 def test_a_worker_that_raises_is_restarted_fresh_and_counted_once(local_ray):
+    from actors.pool import RolloutPool
     from actors.remote import make_rollout_actor
-    from learner.distributed import RolloutPool, _worker_spec
-    from learner.local import object_feature_options, resolve_data
+    from actors.rollout import WorkerSpec
     from vlndist.data import DataDir
     from vlndist.data.tokenizer import Vocabulary
 
     config = load_config(ROOT / "configs" / "smoke.yaml", SMALL)
-    data_dir = resolve_data(config)
+    data_dir = config.data_spec.resolve()
     data = DataDir(data_dir)
     vocab = Vocabulary.build(e.instruction for e in data.episodes(config.train_split))
-    spec = _worker_spec(config, data_dir, vocab, object_feature_options(config, data), "train", 4,
-                        config.env_config, 0)
+    spec = WorkerSpec.from_config(config, data_dir, vocab, config.feature_spec.options(data, config.train_split))
+    spec = spec.replace(batch_size=4, env_config=config.env_config, seed=0)
     said = []
-    pool = RolloutPool(lambda i, fresh=False: make_rollout_actor(spec, cpus=0.5, threads=1, data=("", "", 0)), 1, 3,
-                       said.append)
+    pool = RolloutPool(lambda i, fresh=False: make_rollout_actor(spec, cpus=0.5, threads=1), 1, 3, said.append)
     try:
         pool.submit(0, (2, "sample", 0.0, 0, -1, []))
         _, first = pool.next(180)
@@ -188,7 +189,7 @@ class FakePool:
 
 def test_collector_drops_fragments_past_the_policy_lag_and_of_old_phases(monkeypatch):
     from actors.remote import Fragment
-    from learner.distributed import Collector
+    from actors.pool import Collector
 
     monkeypatch.setattr(ray, "put", lambda value: ("ref", value))
     recs = _records(12)

@@ -3,8 +3,10 @@ burn-in windows, the demonstration ratio), snapshots and their recovery, and re-
 
 from __future__ import annotations
 
+import ast
 import collections
 import os
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -14,7 +16,7 @@ from vlndist.data import DataDir
 from vlndist.env.batch import BatchEnv
 from vlndist.env.config import EnvConfig
 from vlndist.replay import (NO_ORACLE, EpisodeRecord, RecurrentReplay, record_rollouts, resimulate,
-                            snapshot_files)
+                            snapshot, snapshot_files)
 
 
 def make_record(rng, T=None, episode=0, demo=False, priority=None, state_stride=0, hidden=8) -> EpisodeRecord:
@@ -376,6 +378,69 @@ def test_save_snapshot_in_keeps_the_newest(tmp_path):
         rp.save_snapshot_in(tmp_path, keep=2)
     assert sorted(os.listdir(tmp_path)) == ["replay-000000000015.msgpack", "replay-000000000020.msgpack"]
 
+
+@pytest.mark.parametrize("prioritized", [False, True])
+def test_state_dict_round_trip(prioritized):
+    """A replay's state is plain msgpack; loaded into a fresh replay it gives the same records (priorities
+    included), sizes, counters and samples. A bad state names the field and leaves the replay as it was."""
+    rp = filled(seed=6, n=150, prioritized=prioritized)
+    _draws(rp, 2)
+    state = rp.state_dict()
+    state = msgpack.unpackb(msgpack.packb(state, use_bin_type=True), raw=False)  # nothing but msgpack types
+    fresh = RecurrentReplay(capacity_steps=7, seed=99)
+    fresh.load_state_dict(state)
+    assert fresh.config == rp.config and fresh.size == rp.size and fresh.stats == rp.stats
+    for demo in (False, True):
+        assert list(fresh.records(demo)) == list(rp.records(demo))
+        assert [r.priority for r in fresh.records(demo)] == [r.priority for r in rp.records(demo)]
+    assert fresh.state_dict() == rp.state_dict()
+    assert _draws(fresh) == _draws(rp)
+
+    bad = dict(state, agent=dict(state["agent"], columns=dict(state["agent"]["columns"])))
+    p = bad["agent"]["columns"]["priority"]
+    bad["agent"]["columns"]["priority"] = [p[0], p[1], np.full(p[1], -1.0).tobytes()]
+    before = fresh.state_dict()
+    with pytest.raises(ValueError, match="agent.priority"):
+        fresh.load_state_dict(bad)
+    assert fresh.state_dict() == before
+
+
+def test_snapshot_module_is_only_the_envelope(tmp_path):
+    """snapshot.py imports nothing of the replay (it works on any state_dict / load_state_dict object),
+    and the replay package has no import cycle."""
+    imports = {}
+    for path in Path(snapshot.__file__).parent.glob("*.py"):
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level == 1:
+                found |= {node.module.split(".")[0]} if node.module else {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("vlndist.replay."):
+                found.add(node.module.split(".")[2])
+            elif isinstance(node, ast.Import):
+                found |= {a.name.split(".")[2] for a in node.names if a.name.startswith("vlndist.replay.")}
+        imports[path.stem] = found - {path.stem}
+    assert "buffer" not in imports["snapshot"] and imports["snapshot"] <= {"codec"}
+
+    def reaches(a, b, seen=frozenset()):
+        return any(c == b or (c not in seen and c in imports and reaches(c, b, seen | {a})) for c in imports[a])
+
+    assert not [m for m in imports if reaches(m, m)]
+
+    class Counter:  # the envelope round-trips any object with a state dict
+        def __init__(self, n=0):
+            self.n = n
+
+        def state_dict(self):
+            return {"n": self.n}
+
+        def load_state_dict(self, state, where=""):
+            self.n = state["n"]
+
+    snapshot.save_in(Counter(3), tmp_path, number=3)
+    snapshot.save_in(Counter(5), tmp_path, number=5)
+    c = Counter()
+    report = snapshot.restore_latest(c, tmp_path, added_steps=6, counts=lambda t: (t.n, 0))
+    assert c.n == 5 and report.lost_steps == 1 and report.path.name == "replay-000000000005.msgpack"
 
 # --- re-simulation in BatchEnv ------------------------------------------------------------------------
 @pytest.mark.parametrize("space", ["tree", "panoramic"])

@@ -84,7 +84,7 @@ def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(tmp_path):
 
 
 def test_corrupt_checkpoint_falls_back_to_the_previous_one(tmp_path):
-    from learner.local import load_checkpoint
+    from learner.checkpoint import load_checkpoint
 
     root = tmp_path / "run" / "checkpoints"
     with pytest.raises(FileNotFoundError, match="no readable checkpoint"):

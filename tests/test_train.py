@@ -122,14 +122,13 @@ def test_a_phase_may_set_its_own_learning_rate(tmp_path):
 
 
 def test_object_feature_options_follow_the_config(default_world):
-    from learner.local import object_feature_options
     from vlndist.data import DataDir
 
     data = DataDir(default_world[0])
-    plain = object_feature_options(load_config(ROOT / "configs" / "smoke.yaml"), data)
+    plain = load_config(ROOT / "configs" / "smoke.yaml").feature_spec.options(data, "train")
     assert set(plain) == {"dim", "vocab"}  # the defaults are not written, so older policies read the same
-    opts = object_feature_options(load_config(ROOT / "configs" / "smoke.yaml", [
-        "feature_room_prefix=drop", "feature_weighting=presence"]), data)
+    opts = load_config(ROOT / "configs" / "smoke.yaml", [
+        "feature_room_prefix=drop", "feature_weighting=presence"]).feature_spec.options(data, "train")
     assert opts["room_prefix"] == "drop" and opts["weighting"] == "presence"
     assert not any("#" in t for t in opts["vocab"]) and len(opts["vocab"]) <= len(plain["vocab"])
 
@@ -137,21 +136,22 @@ def test_object_feature_options_follow_the_config(default_world):
 def test_ablations_blank_the_instructions_or_the_features(default_world):
     import numpy as np
 
-    from actors.rollout import RolloutWorker
+    from actors.rollout import RolloutWorker, WorkerSpec
     from vlndist.data import DataDir
     from vlndist.data.tokenizer import Vocabulary
     from vlndist.env.config import EnvConfig
 
     data = DataDir(default_world[0])
     vocab = Vocabulary.build(e.instruction for e in data.episodes("train"))
-    kw = dict(model="avast", model_config={"tracker": "ast", "hidden": 16}, vocab=vocab, feature_options={"dim": 32})
-    lang = RolloutWorker(data.root, "val_seen", 4, EnvConfig(action_space="panoramic"), ablate="language", **kw)
+    spec = WorkerSpec(str(data.root), "val_seen", 4, EnvConfig(action_space="panoramic"), "avast",
+                      {"tracker": "ast", "hidden": 16}, vocab, {"dim": 32})
+    lang = RolloutWorker(spec.replace(ablate="language"))
     assert (lang.env.ep_tokens[:, 0] == vocab.cls_id).all() and (lang.env.ep_tokens[:, 1] == vocab.eos_id).all()
     assert not lang.env.ep_tokens[:, 2:].any()
-    vision = RolloutWorker(data.root, "val_seen", 4, EnvConfig(action_space="panoramic"), ablate="vision", **kw)
+    vision = RolloutWorker(spec.replace(ablate="vision"))
     x = vision.inputs(vision.env.reset(seed=0))
     assert not x.pano.any() and not x.cand_feat.any() and x.cand_angle.any()
-    full = RolloutWorker(data.root, "val_seen", 4, EnvConfig(action_space="panoramic"), **kw)
+    full = RolloutWorker(spec)
     assert full.inputs(full.env.reset(seed=0)).pano.any() and np.count_nonzero(full.env.ep_tokens[:, 2:]) > 0
     with pytest.raises(ValueError, match="config ablate='sound' is invalid"):
         load_config(ROOT / "configs" / "smoke.yaml", ["ablate=sound"])
@@ -176,7 +176,7 @@ def test_learner_device_is_resolved_and_checked():
 def _learner_on(device, default_world, model_config, mode="teacher", **learner_options):
     import torch
 
-    from actors.rollout import RolloutWorker
+    from actors.rollout import RolloutWorker, WorkerSpec
     from learner.learner import Learner
     from vlndist.data import DataDir
     from vlndist.data.features import FeatureStore
@@ -189,7 +189,8 @@ def _learner_on(device, default_world, model_config, mode="teacher", **learner_o
     env = EnvConfig(action_space="tree")
     torch.manual_seed(0)
     policy = build_policy("tree_transformer", model_config, len(vocab), 32)
-    worker = RolloutWorker(data.root, "train", 4, env, "tree_transformer", model_config, vocab, {"dim": 32}, seed=0)
+    worker = RolloutWorker(WorkerSpec(str(data.root), "train", 4, env, "tree_transformer", model_config, vocab,
+                                      {"dim": 32}, seed=0))
     records = [e.record for e in worker.run(4, mode)]
     learner = Learner(policy, data, "train", env, vocab, FeatureStore.open(data.root, "objects", dim=32), 4,
                       lr=1e-3, device=device, **learner_options)
@@ -226,7 +227,7 @@ def test_il_weight_adds_that_multiple_of_the_imitation_gradient(default_world):
     for name, algo, w in (("rl", "reinforce", 0.0), ("mix", "reinforce", 0.3), ("bc", "bc", 0.0)):
         learner, records = _learner_on("cpu", default_world, mc, mode="sample")
         learner.grad_clip = float("inf")
-        stats[name] = learner.update(records, algo, il_weight=w)
+        stats[name] = learner.update(records, algo, **({"il_weight": w} if algo == "reinforce" else {}))
         grads[name] = {k: p.grad.clone() for k, p in learner.policy.named_parameters() if p.grad is not None}
     assert abs(stats["mix"]["train/il_loss"] - stats["bc"]["train/bc_loss"]) < 1e-6
     assert "train/il_loss" not in stats["rl"]
@@ -237,9 +238,9 @@ def test_il_weight_adds_that_multiple_of_the_imitation_gradient(default_world):
                                    atol=1e-6, rtol=1e-4)
         moved += float((g - grads["rl"][k]).abs().sum())
     assert moved > 1e-3  # the imitation term does change the gradient
-    with pytest.raises(ValueError, match="mixes imitation into reinforce or sac, not 'bc'"):
+    with pytest.raises(ValueError, match=r"option il_weight is not one of bc's update options \(label_smoothing\)"):
         learner.update(records, "bc", il_weight=0.3)
-    with pytest.raises(ValueError, match="phase il_weight=0.2 is invalid for algo='dagger'"):
+    with pytest.raises(ValueError, match="phase il_weight=0.2 is invalid for algo='dagger': only reinforce, sac read"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: dagger, updates: 3, il_weight: 0.2}]"])
     with pytest.raises(ValueError, match="phase il_weight=-1 is invalid: expected a finite number >= 0"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: reinforce, updates: 3, il_weight: -1}]"])
@@ -257,26 +258,27 @@ def test_sac_phase_syncs_its_target_at_the_start_and_warms_up_the_critics_alone(
     from learner.config import Phase
 
     mc = {"hidden": 16, "heads": 2, "language_layers": 1, "cross_layers": 1, "ffn": 32}
-    learner, records = _learner_on("cpu", default_world, mc, mode="sample")
+    learner, records = _learner_on("cpu", default_world, mc, mode="sample", algorithms=("bc", "sac"))
+    sac = learner.algorithm("sac")
     for _ in range(3):
         learner.update(records, "bc")
-    tau = learner.sac.tau
+    tau = sac.config.tau
     before = {k: v.clone() for k, v in learner.policy.state_dict().items()}
-    stale = max(float((learner.target.state_dict()[k] - v).abs().max()) for k, v in before.items()
+    stale = max(float((sac.target.state_dict()[k] - v).abs().max()) for k, v in before.items()
                 if v.is_floating_point())
     assert stale > 1e-3  # BC moved the policy away from the target made at the start
 
     phase = Phase(algo="sac", updates=5, critic_warmup=2)
-    none = {"il_weight": 0.0, "label_smoothing": 0.0}
+    none = {"il_weight": 0.0}
     assert [phase.learner_options(u) for u in (0, 1, 2)] == [
         {**none, "sync_target": True, "critic_only": True},
         {**none, "sync_target": False, "critic_only": True},
         {**none, "sync_target": False, "critic_only": False}]
-    assert Phase(algo="bc", updates=5).learner_options(0) == {**none, "sync_target": False, "critic_only": False}
-    alpha0 = float(learner.log_alpha.detach())
+    assert Phase(algo="bc", updates=5).learner_options(0) == {"label_smoothing": 0.0}
+    alpha0 = float(sac.log_alpha.detach())
     stats = learner.update(records, "sac", **phase.learner_options(0))
     after = {k: v.clone() for k, v in learner.policy.state_dict().items()}
-    for k, v in learner.target.state_dict().items():  # target = lerp(policy before, policy after, tau)
+    for k, v in sac.target.state_dict().items():  # target = lerp(policy before, policy after, tau)
         if v.is_floating_point():
             torch.testing.assert_close(v, torch.lerp(before[k], after[k], tau), atol=1e-6, rtol=1e-5)
     critic = {k for k, _ in learner.policy.named_parameters() if learner.policy.critic_parameter(k)}
@@ -285,11 +287,11 @@ def test_sac_phase_syncs_its_target_at_the_start_and_warms_up_the_critics_alone(
         if k not in critic:
             assert torch.equal(v, before[k]), f"{k} moved during the critic warm-up"
     assert all(not torch.equal(after[k], before[k]) for k in critic if k.endswith("weight"))
-    assert float(learner.log_alpha.detach()) == alpha0 and "train/sac_critic" in stats
+    assert float(sac.log_alpha.detach()) == alpha0 and "train/sac_critic" in stats
     learner.update(records, "sac", **phase.learner_options(2))  # after the warm-up the actor moves too
     assert any(not torch.equal(v, after[k]) for k, v in learner.policy.state_dict().items() if k.startswith("score."))
-    assert float(learner.log_alpha.detach()) != alpha0
-    with pytest.raises(ValueError, match="sync_target / critic_only are SAC-discrete's, not 'bc'"):
+    assert float(sac.log_alpha.detach()) != alpha0
+    with pytest.raises(ValueError, match="option critic_only is not one of bc's update options"):
         learner.update(records, "bc", critic_only=True)
     with pytest.raises(ValueError, match="phase critic_warmup=3 is invalid for algo='reinforce'"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: reinforce, updates: 5, critic_warmup: 3}]"])
@@ -314,7 +316,7 @@ def test_object_words_share_the_instruction_embedding(default_world):
     import numpy as np
     import torch
 
-    from learner.local import feature_words
+    from vlndist.data.spec import feature_words
     from vlndist.data import DataDir
     from vlndist.data.features import object_vocabulary
     from vlndist.data.tokenizer import Vocabulary
@@ -351,21 +353,21 @@ def test_noisy_demonstrations_take_other_moves_and_keep_the_teachers_labels(defa
     far more often than chance), and beta0 = 1 is the plain teacher, draw for draw."""
     import numpy as np
 
-    from actors.rollout import RolloutWorker
+    from actors.rollout import RolloutWorker, WorkerSpec
     from vlndist.data import DataDir
     from vlndist.data.tokenizer import Vocabulary
     from vlndist.env.config import EnvConfig
 
     data = DataDir(default_world[0])
     vocab = Vocabulary.build(e.instruction for e in data.episodes("train"))
-    kw = dict(model="tree_transformer", model_config={"hidden": 16, "heads": 2, "ffn": 16}, vocab=vocab,
-              feature_options={"dim": 32}, seed=0)
     for space in ("tree", "panoramic"):
-        plain = RolloutWorker(data.root, "train", 8, EnvConfig(action_space=space), **kw).run(48, "teacher")
-        again = RolloutWorker(data.root, "train", 8, EnvConfig(action_space=space), **kw).run(48, "teacher", 1.0)
+        spec = WorkerSpec(str(data.root), "train", 8, EnvConfig(action_space=space), "tree_transformer",
+                          {"hidden": 16, "heads": 2, "ffn": 16}, vocab, {"dim": 32}, seed=0)
+        plain = RolloutWorker(spec).run(48, "teacher")
+        again = RolloutWorker(spec).run(48, "teacher", 1.0)
         assert [e.record.actions.tolist() for e in plain] == [e.record.actions.tolist() for e in again]
         assert all((e.record.actions == e.record.oracle_actions).all() and e.metrics["sr"] == 1.0 for e in plain)
-        noisy = RolloutWorker(data.root, "train", 8, EnvConfig(action_space=space), **kw).run(48, "teacher", 0.6)
+        noisy = RolloutWorker(spec).run(48, "teacher", 0.6)
         acts = np.concatenate([e.record.actions for e in noisy])
         labels = np.concatenate([e.record.oracle_actions for e in noisy])
         assert 0.15 < np.mean(acts != labels) < 0.5  # 40% of the teacher's moves, fewer once STOP is due
@@ -433,7 +435,7 @@ def test_the_final_table_evaluates_the_selected_average_not_the_latest(tmp_path,
     import torch
     from safetensors.torch import load_file
 
-    import learner.local as local
+    import learner.local as local  # its evaluators score through this name
 
     calls = []
     real = local.evaluate_split
@@ -493,16 +495,17 @@ def test_a_phases_label_smoothing_reaches_the_bc_and_dagger_losses_and_bad_value
     # the same loss computed outside the learner (this model has no dropout, so train and eval mode agree)
     learner.policy.eval()
     with torch.no_grad():
-        out, x, valid, _ = learner._forward(records)
-        labels = learner._pad(records, "oracle_actions", valid.shape[1], np.int64)
-        want = algos.bc_loss(out.logits, x.cand_mask, labels, valid, algos.BCConfig(0.2))["loss"]
+        batch = learner.batch(records, ("oracle_actions",))
+        out = learner.policy.evaluate(batch.language(learner.policy), batch.inputs, batch.valid)
+        want = algos.bc_loss(out.logits, batch.mask, batch.fields["oracle_actions"], batch.valid,
+                             algos.BCConfig(0.2))["loss"]
     assert smooth != pytest.approx(plain, abs=1e-4)  # smoothing changes the loss
     assert smooth == pytest.approx(float(want), abs=1e-5) and dagger == pytest.approx(float(want), abs=1e-5)
     with pytest.raises(ValueError, match="phase label_smoothing=1.0 is invalid: expected a number in"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 5, label_smoothing: 1.0}]"])
     with pytest.raises(ValueError, match="phase label_smoothing=0.1 is invalid for algo='sac'"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: sac, updates: 5, label_smoothing: 0.1}]"])
-    with pytest.raises(ValueError, match="label_smoothing=0.1 smooths bc or dagger labels, not 'reinforce'"):
+    with pytest.raises(ValueError, match="option label_smoothing is not one of reinforce's update options"):
         learner.update(records, "reinforce", label_smoothing=0.1)
 
 
@@ -516,8 +519,10 @@ def test_the_on_track_loss_labels_each_decision_by_its_distance_to_the_gold_path
     learner, records = _learner_on("cpu", default_world, mc, mode="sample")  # sampled walks leave the path
     env = learner.env
     with torch.no_grad():
-        out, x, valid, obs = learner._forward(records)
-        targets, labelled = learner._on_track(obs, valid)
+        batch = learner.batch(records)
+        out = learner.policy.evaluate(batch.language(learner.policy), batch.inputs, batch.valid)
+        targets, labelled = algos.OnTrackTerm.labels(batch)
+        obs, valid = batch.obs, batch.valid
     # the labels, one decision at a time: the geodesic distance from the viewpoint the decision is taken at
     # to the nearest viewpoint of the record's gold path
     n_on = n_off = 0

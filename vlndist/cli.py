@@ -50,7 +50,7 @@ def _print_stats(stats: dict) -> None:
 def _eval_file(args) -> int:
     from . import metrics
     from .data import DataDir
-    from .evaluation import json_summary, parse_results, score_results
+    from .eval.scoring import json_summary, parse_results, score_results
 
     data = DataDir(args.data)
     path = Path(args.results)
@@ -68,7 +68,7 @@ def _baseline(args) -> int:
     from . import metrics
     from .baselines import make_agent, run_agent
     from .data import DataDir
-    from .evaluation import episode_record, json_summary, write_results
+    from .eval.scoring import episode_record, json_summary, write_results
 
     data = DataDir(args.data)
     walks = run_agent(data, args.split, make_agent(args.agent, data), seed=args.seed, limit=args.limit)
@@ -91,7 +91,7 @@ def _quickstart(args) -> int:
     from .data import DataDir
     from .data.synth import SynthConfig, generate_world
     from .data.synth.stats import world_statistics
-    from .evaluation import episode_record
+    from .eval.scoring import episode_record
 
     out = Path(args.out)
     t = time.perf_counter()
@@ -155,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--address", help="train on a Ray cluster: auto, or ray://HOST:PORT (default: one process)")
     t.set_defaults(func=_train)
 
-    from .evaluate import add_eval_parser
+    from .eval.command import add_eval_parser
     from .serve.cli import add_serve_parser
 
     add_eval_parser(sub)

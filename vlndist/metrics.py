@@ -33,6 +33,11 @@ from vlndist.env.tree import PARENT, TrajectoryTree
 SUCCESS_DISTANCE = 3.0
 
 STANDARD_KEYS = ("sr", "ne", "tl", "spl", "osr", "ndtw", "sdtw", "cls")
+# the papers' analyses in a pooled summary: the tree paper's #BT, identified-path nDTW and delta nDTW per
+# correction, and the DAgger analyses' repeated-error, get-back and back-to-previous rates
+ANALYSIS_KEYS = ("backtracks", "identified_ndtw", "delta_ndtw", "repeated_error_rate", "get_back_rate",
+                 "back_to_previous_rate")
+SUMMARY_KEYS = STANDARD_KEYS + ANALYSIS_KEYS  # what training, evaluation and MLflow report of a split
 ANALYSIS_COUNT_KEYS = ("backtracks", "visited", "repeated_errors", "deviations", "get_backs",
                        "back_to_previous")
 
@@ -318,8 +323,7 @@ def pool(records: Sequence[dict]) -> dict:
     have = n > 0 and all(all(k in rec for k in ANALYSIS_COUNT_KEYS + (
         "identified_ndtw", "delta_ndtw_sum", "corrections")) for rec in records)
     if not have:
-        for k in ("backtracks", "identified_ndtw", "repeated_error_rate", "get_back_rate",
-                  "back_to_previous_rate", "delta_ndtw"):
+        for k in ANALYSIS_KEYS:
             out[k] = None
         return out
 

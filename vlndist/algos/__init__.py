@@ -11,18 +11,26 @@ hyper-parameters in one frozen, validated dataclass each). All take the per-step
 - :mod:`.elbo`: the AVAST ELBO (Eq. 16) as an auxiliary loss;
 - :mod:`.on_track`: on-track prediction (r2r-external-memory paper, section 3.2) as an auxiliary loss;
 - :mod:`.common`: :func:`masked_log_softmax` and the other masked helpers they share.
+
+Each algorithm module also holds one :class:`~.base.Algorithm` object (its record fields, rollout mode, phase
+options, loss and state) that the learner drives; :mod:`.registry` maps a config's ``algo:`` name to it.
 """
 
-from .bc import BCConfig, bc_loss, cross_entropy
+from .base import Algorithm, Batch
+from .bc import BC, BCConfig, bc_loss, cross_entropy
 from .common import gather_actions, masked_entropy, masked_log_softmax, masked_mean, masked_softmax
-from .dagger import DAggerConfig, beta_at, dagger_loss, mix_actions
-from .elbo import ELBOConfig, elbo_loss
-from .on_track import OnTrackConfig, on_track_labels, on_track_loss
-from .reinforce import REINFORCEConfig, discounted_returns, reinforce_loss, truncated_ratios
-from .sac_discrete import (SACDiscreteConfig, init_log_alpha, sac_discrete_loss, soft_state_value, soft_update,
+from .dagger import DAgger, DAggerConfig, beta_at, dagger_loss, mix_actions
+from .elbo import ELBOConfig, ELBOTerm, elbo_loss
+from .on_track import OnTrackConfig, OnTrackTerm, on_track_labels, on_track_loss
+from .reinforce import REINFORCE, REINFORCEConfig, discounted_returns, reinforce_loss, truncated_ratios
+from .registry import algorithm, auxiliary_terms, names, register
+from .sac_discrete import (SACDiscrete, SACDiscreteConfig, init_log_alpha, sac_discrete_loss, soft_state_value, soft_update,
                            target_entropy, td_targets)
 
 __all__ = [
+    "Algorithm", "BC", "Batch", "DAgger", "ELBOTerm", "OnTrackTerm", "REINFORCE", "SACDiscrete", "algorithm",
+    "auxiliary_terms", "names",
+    "register",
     "BCConfig", "DAggerConfig", "ELBOConfig", "OnTrackConfig", "REINFORCEConfig", "SACDiscreteConfig",
     "bc_loss", "beta_at", "cross_entropy", "dagger_loss", "discounted_returns", "elbo_loss", "gather_actions",
     "init_log_alpha", "masked_entropy", "masked_log_softmax", "masked_mean", "masked_softmax", "mix_actions", "on_track_labels", "on_track_loss",

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import torch
 
+from ..replay.record import NO_ORACLE
+from .base import Algorithm
 from .common import check_actions, check_number, check_shapes, gather_actions, masked_log_softmax, masked_mean
 
 
@@ -59,3 +61,42 @@ def bc_loss(logits: torch.Tensor, mask: torch.Tensor, teacher_actions: torch.Ten
         greedy = logits.masked_fill(~mask.bool(), float("-inf")).argmax(-1)
         accuracy = masked_mean((greedy == teacher_actions.long()).float(), valid)
     return {"loss": loss, "accuracy": accuracy}
+
+
+def prefixed(name: str, losses: dict) -> dict:
+    """``{"loss": l, ...}`` -> ``{"<name>_loss": l, ...}``: an algorithm's diagnostics under its own name."""
+    return {f"{name}_{k}": v for k, v in losses.items()}
+
+
+def imitation_term(batch, out, weight: float) -> tuple[torch.Tensor, dict]:
+    """``weight x`` the cross-entropy to the stored oracle labels along the episodes' own paths (steps without
+    a label left out): the IL + RL mixture an RL phase adds with ``il_weight`` (EnvDrop, Tan et al. 2019,
+    "Learning to Navigate Unseen Environments: Back Translation with Environmental Dropout", whose loss is
+    L_RL + il_weight L_IL)."""
+    labels = batch.fields["oracle_actions"]
+    labelled = batch.valid & (labels != NO_ORACLE)
+    il = bc_loss(out.logits, batch.mask, labels.masked_fill(~labelled, 0), labelled, BCConfig())
+    return weight * il["loss"], {"il_loss": il["loss"], "il_accuracy": il["accuracy"]}
+
+
+class BC(Algorithm):
+    """Behaviour cloning on the teacher's labels; a phase's ``beta0`` below 1 injects noise into the
+    demonstrations (the rollout worker's DART noise), its ``label_smoothing`` smooths the labels."""
+
+    name = "bc"
+    rollout_mode = "teacher"
+    fields = ("oracle_actions",)
+    phase_options = ("beta0", "label_smoothing")
+    update_options = ("label_smoothing",)
+
+    @classmethod
+    def rollout_beta(cls, phase, update: int) -> float:
+        return float(phase.beta0)
+
+    @classmethod
+    def options(cls, phase, update: int) -> dict:
+        return {"label_smoothing": float(phase.label_smoothing)}
+
+    def loss(self, batch, out, policy, label_smoothing: float = 0.0):
+        losses = bc_loss(out.logits, batch.mask, batch.fields["oracle_actions"], batch.valid, BCConfig(label_smoothing))
+        return losses["loss"], prefixed(self.name, losses)

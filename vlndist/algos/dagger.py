@@ -29,7 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .bc import cross_entropy
+from .base import Algorithm
+from .bc import cross_entropy, prefixed
 from .common import check_choice, check_int, check_number, masked_mean
 
 SCHEDULES = ("linear", "exponential")
@@ -113,3 +114,30 @@ def dagger_loss(logits: torch.Tensor, mask: torch.Tensor, oracle_actions: torch.
         greedy = logits.masked_fill(~mask.bool(), float("-inf")).argmax(-1)
         accuracy = masked_mean((greedy == oracle_actions.long()).float(), valid)
     return {"loss": masked_mean(ce, valid), "accuracy": accuracy}
+
+
+class DAgger(Algorithm):
+    """DAgger with a linear beta schedule over the phase, from its ``beta0`` to its ``beta_min``, trained on
+    the replay of every oracle-labelled episode so far (the aggregated dataset D <- D u D_i of Algorithm 3.1,
+    FIFO at the config's replay_capacity steps)."""
+
+    name = "dagger"
+    rollout_mode = "dagger"
+    uses_replay = True
+    fields = ("oracle_actions",)
+    phase_options = ("beta0", "beta_min", "label_smoothing")
+    update_options = ("label_smoothing",)
+
+    @classmethod
+    def rollout_beta(cls, phase, update: int) -> float:
+        return DAggerConfig(beta0=phase.beta0, beta_min=phase.beta_min, schedule="linear",
+                            decay_iterations=max(1, phase.updates)).beta_at(update)
+
+    @classmethod
+    def options(cls, phase, update: int) -> dict:
+        return {"label_smoothing": float(phase.label_smoothing)}
+
+    def loss(self, batch, out, policy, label_smoothing: float = 0.0):
+        losses = dagger_loss(out.logits, batch.mask, batch.fields["oracle_actions"], batch.valid,
+                             DAggerConfig(label_smoothing=label_smoothing))
+        return losses["loss"], prefixed(self.name, losses)

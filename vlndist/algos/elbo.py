@@ -42,3 +42,21 @@ def elbo_loss(kl: torch.Tensor, recon_logp: torch.Tensor, valid: torch.Tensor,
     steps). ``kl``, ``recon_logp``, ``valid``: one shape, e.g. (B, T)."""
     check_shapes(recon_logp=(recon_logp, kl.shape), valid=(valid, kl.shape))
     return config.weight * masked_mean(config.kl_weight * kl - recon_logp, valid)
+
+
+class ELBOTerm:
+    """The AVAST ELBO on the taken actions, added to any algorithm's loss for a policy whose config sets
+    ``elbo_weight`` (weighted by ``elbo_weight`` / the observation's size, and ``kl_weight``)."""
+
+    name = "elbo"
+    fields = ("actions",)
+
+    @staticmethod
+    def applies(policy) -> bool:
+        return hasattr(policy, "elbo_terms") and bool(getattr(policy.config, "elbo_weight", 0))
+
+    def __call__(self, batch, out, policy) -> tuple[torch.Tensor, dict]:
+        terms = policy.elbo_terms(out, batch.fields["actions"], batch.valid)
+        cfg = ELBOConfig(weight=policy.config.elbo_weight / policy.observation_size, kl_weight=policy.config.kl_weight)
+        elbo = elbo_loss(terms["kl"], terms["recon"], batch.valid, cfg)
+        return elbo, {"elbo": elbo}

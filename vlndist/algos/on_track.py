@@ -63,3 +63,29 @@ def on_track_loss(logits: torch.Tensor, targets: torch.Tensor, labelled: torch.T
         accuracy = masked_mean(((logits > 0).to(targets.dtype) == targets).float(), labelled)
         on_fraction = masked_mean(targets.float(), labelled)
     return {"loss": loss, "accuracy": accuracy, "on_fraction": on_fraction}
+
+
+class OnTrackTerm:
+    """The on-track loss (weighted by the policy config's ``on_track_weight``) on every decision of the batch,
+    each labelled by its viewpoint's geodesic distance to its episode's gold path."""
+
+    name = "on_track"
+    fields = ()
+
+    @staticmethod
+    def applies(policy) -> bool:
+        return bool(getattr(policy.config, "on_track_weight", 0))
+
+    @staticmethod
+    def labels(batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Targets and labelled steps (B, T) of the batch's decisions (:func:`on_track_labels`)."""
+        env = batch.env
+        vp = np.asarray(batch.obs["viewpoint"])
+        gold = env.ep_gold[np.asarray(batch.obs["episode"])]  # (B, T, R), padded with the goal
+        targets, labelled = on_track_labels(env.world.dist(vp[..., None], gold).min(axis=-1))
+        return (torch.from_numpy(targets).to(batch.device),
+                torch.from_numpy(labelled).to(batch.device) & batch.valid.bool())
+
+    def __call__(self, batch, out, policy) -> tuple[torch.Tensor, dict]:
+        track = on_track_loss(out.aux["on_track"], *self.labels(batch))
+        return policy.config.on_track_weight * track["loss"], {f"on_track_{k}": v for k, v in track.items()}

@@ -5,7 +5,9 @@ section 5 / Fig. 1(b)), made tolerant of slightly stale episodes by truncated im
 
 For stored episodes (B, T) with rewards ``r_t`` (the AVAST reward, Eq. 19, or any other):
 
-    G_t    = sum_{k >= t} gamma^(k - t) r_k            (discounted return, within the episode)
+    G_t    = sum_{k >= t} gamma^(k - t) r_k            (discounted return, within the episode; a truncated
+             + gamma^(T - t) V(s_T)                      episode, cut off at s_T without STOP, bootstraps
+                                                         from the detached value of s_T)
     A_t    = G_t - V(s_t)                               (the baseline is detached in the policy term)
     A_t   <- (A_t - mean A) / (std A + 1e-8)            (optional, over the batch's valid steps)
     rho_t  = min(rho_bar, pi(a_t | s_t) / mu(a_t | s_t))  (detached; mu = the rollout policy, from the
@@ -29,6 +31,8 @@ from dataclasses import dataclass
 
 import torch
 
+from .base import Algorithm
+from .bc import imitation_term, prefixed
 from .common import (check_actions, check_bool, check_number, check_shapes, count, gather_actions,
                      masked_entropy, masked_log_softmax, masked_mean)
 
@@ -52,15 +56,21 @@ class REINFORCEConfig:
         check_number(self, "rho_bar", 0.0, lo_open=True, allow_inf=True)
 
 
-def discounted_returns(rewards: torch.Tensor, valid: torch.Tensor, gamma: float) -> torch.Tensor:
+def discounted_returns(rewards: torch.Tensor, valid: torch.Tensor, gamma: float,
+                       bootstrap: torch.Tensor | None = None, values: torch.Tensor | None = None) -> torch.Tensor:
     """``G_t = r_t + gamma G_{t+1}`` along the last dim (B, T), with ``G = 0`` at invalid steps; an
-    episode ends at its last valid step (rewards at padding are ignored, not discounted in)."""
+    episode ends at its last valid step (rewards at padding are ignored, not discounted in). Where
+    ``bootstrap`` (B, T) is True (the step after a truncated episode's last decision), ``G = values``
+    there, so the return continues with the value of the state the episode was cut off in."""
     valid = valid.bool()
     r = torch.where(valid, rewards, torch.zeros_like(rewards))
+    tail = torch.zeros_like(r)
+    if bootstrap is not None:
+        tail = torch.where(bootstrap.bool(), values.detach().to(r.dtype), tail)
     returns = torch.zeros_like(r)
     g = torch.zeros_like(r[..., 0])
     for t in range(r.shape[-1] - 1, -1, -1):
-        g = torch.where(valid[..., t], r[..., t] + gamma * g, torch.zeros_like(g))
+        g = torch.where(valid[..., t], r[..., t] + gamma * g, tail[..., t])
         returns[..., t] = g
     return returns
 
@@ -73,10 +83,10 @@ def truncated_ratios(logp_actions: torch.Tensor, behaviour_logp: torch.Tensor, r
 
 def reinforce_loss(logits: torch.Tensor, mask: torch.Tensor, values: torch.Tensor, actions: torch.Tensor,
                    rewards: torch.Tensor, valid: torch.Tensor, config: REINFORCEConfig = REINFORCEConfig(),
-                   behaviour_logp: torch.Tensor | None = None) -> dict:
+                   behaviour_logp: torch.Tensor | None = None, bootstrap: torch.Tensor | None = None) -> dict:
     """The module doc's loss. ``logits`` / ``mask`` (B, T, C); ``values``, ``actions``, ``rewards``,
     ``valid`` and ``behaviour_logp`` (log mu(a_t | s_t) recorded by the rollout worker; None = on-policy)
-    (B, T).
+    (B, T); ``bootstrap`` (B, T): the steps whose value a truncated episode's return bootstraps from.
 
     Returns scalars: ``loss`` (the total, differentiable), ``policy``, ``value``, ``entropy`` (its terms,
     differentiable) and detached diagnostics ``mean_ratio`` (mean untruncated pi / mu), ``mean_rho``
@@ -89,7 +99,7 @@ def reinforce_loss(logits: torch.Tensor, mask: torch.Tensor, values: torch.Tenso
     check_actions(mask, actions, valid)
 
     # returns and advantages (no gradient: the baseline is detached in the policy term)
-    returns = discounted_returns(rewards.detach().to(values.dtype), valid, config.gamma)
+    returns = discounted_returns(rewards.detach().to(values.dtype), valid, config.gamma, bootstrap, values)
     advantages = (returns - values.detach()).masked_fill(~valid, 0.0)
     mean_advantage = masked_mean(advantages, valid)
     if config.normalize_advantages:
@@ -121,3 +131,35 @@ def reinforce_loss(logits: torch.Tensor, mask: torch.Tensor, values: torch.Tenso
             "mean_advantage": mean_advantage,
         }
     return {"loss": loss, "policy": policy, "value": value, "entropy": entropy, **diagnostics}
+
+
+class REINFORCE(Algorithm):
+    """REINFORCE with a baseline on the policy's own samples (``gamma`` and ``entropy`` of the training
+    config); a phase's ``il_weight`` mixes in imitation of the oracle's labels."""
+
+    name = "reinforce"
+    rollout_mode = "sample"
+    fields = ("actions", "rewards", "behaviour_logp", "oracle_actions")
+    bootstrap = True
+    phase_options = ("il_weight",)
+    update_options = ("il_weight",)
+
+    def __init__(self, policy, config=None, device="cpu"):
+        super().__init__(policy, config, device)
+        self.config = (REINFORCEConfig(gamma=config.gamma, ent_coef=config.entropy) if config is not None
+                       else REINFORCEConfig())
+
+    @classmethod
+    def options(cls, phase, update: int) -> dict:
+        return {"il_weight": float(phase.il_weight)}
+
+    def loss(self, batch, out, policy, il_weight: float = 0.0):
+        f = batch.fields
+        losses = reinforce_loss(out.logits, batch.mask, out.value, f["actions"], f["rewards"], batch.valid,
+                                self.config, behaviour_logp=f["behaviour_logp"], bootstrap=batch.bootstrap)
+        loss, stats = losses["loss"], prefixed(self.name, losses)
+        if il_weight:
+            il, il_stats = imitation_term(batch, out, il_weight)
+            loss = loss + il
+            stats.update(il_stats)
+        return loss, stats

@@ -8,7 +8,9 @@ exp(log_alpha)``, and ``pi`` the current policy (a softmax over ``A(s)``):
 
     V(s)      = sum_{a in A(s)} pi(a|s) [min(Q1_targ, Q2_targ)(s, a) - alpha log pi(a|s)]    (Eq. 10 / 3)
     y_t       = r_t + gamma (1 - d_t) V(s_{t+1})         (s_{t+1} = step t+1 of the same sequence;
-                                                           d_t = 1 at the episode's last valid step)
+                                                           d_t = 1 at the last step of an episode that
+                                                           ended with STOP; a truncated episode's last step
+                                                           bootstraps from the state it was cut off in)
     L_Q       = mean_t (Q1(s_t, a_t) - y_t)^2 + mean_t (Q2(s_t, a_t) - y_t)^2                 (Eq. 2)
     L_pi      = mean_t sum_{a in A(s_t)} pi(a|s_t) [alpha log pi(a|s_t) - min(Q1, Q2)(s_t, a)]  (Eq. 12)
     L_alpha   = mean_{t: |A(s_t)| > 1} log_alpha [H(s_t) - H_bar(s_t)]                         (Eq. 11)
@@ -32,12 +34,15 @@ Target networks follow the critics by Polyak averaging, :func:`soft_update` (Eq.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
+from .base import Algorithm
+from .bc import imitation_term, prefixed
 from .common import (check_actions, check_bool, check_choice, check_number, check_shapes, gather_actions,
                      masked_log_softmax, masked_mean)
 
@@ -115,12 +120,14 @@ def soft_state_value(logits: torch.Tensor, mask: torch.Tensor, q1: torch.Tensor,
     return (pi * (q - alpha * logp)).sum(-1)
 
 
-def td_targets(rewards: torch.Tensor, state_values: torch.Tensor, valid: torch.Tensor, gamma: float) -> torch.Tensor:
+def td_targets(rewards: torch.Tensor, state_values: torch.Tensor, valid: torch.Tensor, gamma: float,
+               bootstrap: torch.Tensor | None = None) -> torch.Tensor:
     """``y_t = r_t + gamma (1 - d_t) V(s_{t+1})`` along dim 1 of (B, T), ``V(s_{t+1})`` the next step's
-    entry of ``state_values``; ``d_t = 1`` where step t+1 is not valid (the episode's last step, and
-    padding). 0 at invalid steps."""
+    entry of ``state_values``; ``d_t = 1`` where step t+1 is neither valid nor a ``bootstrap`` step (the
+    last step of an episode that ended with STOP, and padding); a truncated episode's last step looks at
+    its bootstrap step. 0 at invalid steps."""
     valid = valid.bool()
-    not_done = next_step(valid, fill=False)
+    not_done = next_step(valid if bootstrap is None else valid | bootstrap.bool(), fill=False)
     v_next = torch.where(not_done, next_step(state_values), torch.zeros_like(state_values))
     y = rewards + gamma * v_next
     return torch.where(valid, y, torch.zeros_like(y))
@@ -145,11 +152,12 @@ def demo_margin_loss(q: torch.Tensor, mask: torch.Tensor, actions: torch.Tensor,
 def sac_discrete_loss(logits: torch.Tensor, mask: torch.Tensor, q1: torch.Tensor, q2: torch.Tensor,
                       target_q1: torch.Tensor, target_q2: torch.Tensor, actions: torch.Tensor,
                       rewards: torch.Tensor, valid: torch.Tensor, log_alpha: torch.Tensor | float,
-                      config: SACDiscreteConfig = SACDiscreteConfig(), demo: torch.Tensor | None = None) -> dict:
+                      config: SACDiscreteConfig = SACDiscreteConfig(), demo: torch.Tensor | None = None,
+                      bootstrap: torch.Tensor | None = None) -> dict:
     """The module doc's losses on sequences (B, T) of whole episodes. ``logits``, ``mask``, ``q1``,
     ``q2`` (B, T, C): the online policy's evaluation (with gradients); ``target_q1`` / ``target_q2``
     (B, T, C): the target network's evaluation of the same sequences (detached here); ``actions``,
-    ``rewards``, ``valid`` (B, T); ``log_alpha`` a scalar (a parameter when ``learn_alpha``); ``demo``
+    ``rewards``, ``valid`` (B, T); ``bootstrap`` (B, T): the step after each truncated episode's last decision; ``log_alpha`` a scalar (a parameter when ``learn_alpha``); ``demo``
     (B,) or (B, T) bool, True for expert-demonstration steps.
 
     Returns scalars: ``loss = critic + actor + alpha_loss + demo_coef * demo`` (sum the parts with one
@@ -174,7 +182,7 @@ def sac_discrete_loss(logits: torch.Tensor, mask: torch.Tensor, q1: torch.Tensor
     # critic: TD targets from the next step of the same sequence (target Qs, current policy, no gradient)
     with torch.no_grad():
         v = soft_state_value(logits.detach(), mask, target_q1.detach(), target_q2.detach(), alpha)
-        y = td_targets(rewards.detach().to(v.dtype), v, valid, config.gamma)
+        y = td_targets(rewards.detach().to(v.dtype), v, valid, config.gamma, bootstrap)
     q1_a, q2_a = gather_actions(q1, actions), gather_actions(q2, actions)
     critic = masked_mean((q1_a - y) ** 2, valid) + masked_mean((q2_a - y) ** 2, valid)
 
@@ -216,3 +224,78 @@ def sac_discrete_loss(logits: torch.Tensor, mask: torch.Tensor, q1: torch.Tensor
         }
     return {"loss": loss, "critic": critic, "actor": actor, "alpha_loss": alpha_loss, "demo": demo_term,
             **diagnostics}
+
+
+class SACDiscrete(Algorithm):
+    """SAC-discrete on samples of the recurrent replay, with the config's demonstrations (``sac_*`` keys,
+    ``gamma``, ``demo_episodes``). Owns a target copy of the policy (its twin Q heads give the TD targets) and
+    the temperature with its optimiser. Phase options: ``il_weight`` (the imitation mixture) and
+    ``critic_warmup`` (the phase's first N updates step the twin Q heads alone); at a phase's first update the
+    target starts as a copy of the policy it fine-tunes."""
+
+    name = "sac"
+    rollout_mode = "sample"
+    uses_replay = True
+    fields = ("actions", "rewards", "oracle_actions")
+    bootstrap = True
+    phase_options = ("il_weight", "critic_warmup")
+    update_options = ("il_weight", "sync_target", "critic_only")
+
+    def __init__(self, policy, config=None, device="cpu"):
+        super().__init__(policy, config, device)
+        self.config = config.sac_config if config is not None else SACDiscreteConfig()
+        self.target = copy.deepcopy(policy).to(self.device).eval().requires_grad_(False)
+        alpha = init_log_alpha(self.config)
+        self.log_alpha = nn.Parameter(alpha.detach().to(self.device), requires_grad=alpha.requires_grad)
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=getattr(config, "lr", 1e-4))
+
+    @classmethod
+    def options(cls, phase, update: int) -> dict:
+        return {"il_weight": float(phase.il_weight), "sync_target": update == 0,
+                "critic_only": update < phase.critic_warmup}
+
+    def begin(self, policy, sync_target: bool = False, **options) -> None:
+        if sync_target:
+            soft_update(self.target, policy, 1.0)
+
+    def loss(self, batch, out, policy, il_weight: float = 0.0, sync_target: bool = False, critic_only: bool = False):
+        f = batch.fields
+        with torch.no_grad():
+            tout = self.target.evaluate(batch.language(self.target), batch.inputs, batch.evaluated)
+        losses = sac_discrete_loss(out.logits, batch.mask, out.q1, out.q2, tout.q1, tout.q2, f["actions"],
+                                   f["rewards"], batch.valid, self.log_alpha, self.config, demo=batch.demo,
+                                   bootstrap=batch.bootstrap)
+        loss = losses["critic"] + self.config.demo_coef * losses["demo"] if critic_only else losses["loss"]
+        stats = prefixed(self.name, losses)
+        if il_weight:
+            il, il_stats = imitation_term(batch, out, il_weight)
+            loss = loss + il
+            stats.update(il_stats)
+        return loss, stats
+
+    def with_auxiliaries(self, critic_only: bool = False, **options) -> bool:
+        return not critic_only
+
+    def after_backward(self, policy, critic_only: bool = False, **options) -> None:
+        if critic_only:  # the warm-up steps the twin Q heads alone
+            for name, p in policy.named_parameters():
+                if not policy.critic_parameter(name):
+                    p.grad = None
+
+    def zero_grad(self) -> None:
+        self.alpha_optimizer.zero_grad(set_to_none=True)
+
+    def after_step(self, policy, critic_only: bool = False, **options) -> None:
+        if self.config.learn_alpha and not critic_only:
+            self.alpha_optimizer.step()
+        soft_update(self.target, policy, self.config.tau)
+
+    def state_dict(self) -> dict:
+        return {"alpha_optimizer": self.alpha_optimizer.state_dict(), "log_alpha": self.log_alpha.detach().cpu().clone(),
+                "target": {k: v.detach().to("cpu", copy=True) for k, v in self.target.state_dict().items()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        self.target.load_state_dict(state["target"])

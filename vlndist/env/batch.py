@@ -15,8 +15,10 @@ Implements the tree paper (``../shared/papers/tree-structured-trajectory-encodin
 
 Where the paper leaves details open this follows the env issue: candidates are padded to
 ``max_candidates`` and, when more exist, those from the least recent via-node are dropped (counted in
-``dropped_candidates``); when the decision budget is spent without STOP the episode ends as if the agent
-stopped where it stands (that step's reward is the move's reward plus the terminal reward).
+``dropped_candidates``); when the decision budget is spent without STOP the episode is *truncated*: it ends
+where the agent stands (scored as if it stopped there), its last step's reward is the move's reward alone,
+and a learner bootstraps from the value of the state it was cut off in (``truncated`` marks those slots).
+STOP *terminates* an episode, and only STOP earns the terminal reward.
 
 Observations are ids only (global viewpoint indices of the env's :class:`World`, tree node indices); the
 model side gathers features. Finished slots are refilled at once from the episode stream.
@@ -170,6 +172,7 @@ class BatchEnv:
         self.t_excl = np.zeros((B, N, self.world.max_degree), dtype=bool)
         self.traj = np.zeros((B, T), dtype=np.int64)  # node walked at each time step (traj[:, 0] = root)
         self.in_run = np.zeros(B, dtype=bool)
+        self.truncated = np.zeros(B, dtype=bool)  # the last step ended the slot's episode without STOP
         self.full_row = np.zeros((R + 1, B))  # transposed: the cumulative minimum runs across the batch
         self.node_row = np.zeros((B, N, R + 1)) if self.config.reward == "tree_ndtw" else None
         self._ar = np.arange(B)
@@ -400,7 +403,8 @@ class BatchEnv:
                 step_r = np.where(d < self.prev_dist, 1.0, -1.0) + (full - self.prev_full)
                 end_r = np.where(success, 2.0 + 2.0 * full, -2.0)
             self.prev_full[:] = full
-        reward = np.where(idle, 0.0, step_r) + np.where(done, end_r, 0.0)
+        reward = np.where(idle, 0.0, step_r) + np.where(stop, end_r, 0.0)  # truncation: no terminal reward
+        self.truncated = done & ~stop
         self.prev_dist[:] = d
         return reward, done
 

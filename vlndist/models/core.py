@@ -24,10 +24,9 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
-from ..data.errors import DataError
 from ..data.paths import atomic_write_bytes
 from ..data.tokenizer import Vocabulary
 from .inputs import StepInputs
@@ -176,37 +175,3 @@ class Policy(nn.Module):
         meta = {"format": FORMAT, "model": self.name, "config": asdict(self.config), "vocab": vocab.to_json(),
                 "feature_dim": self.feature_dim, **(extra or {})}
         atomic_write_bytes(path / "policy.json", json.dumps(meta, indent=1).encode())
-
-
-def load_policy(path: str | Path, registry: dict | None = None) -> tuple[Policy, Vocabulary, dict]:
-    """Rebuild a saved policy: (policy, vocabulary, metadata). A missing or corrupt file is a DataError
-    naming it; weights are read with safetensors (no pickled code runs)."""
-    from . import MODELS
-
-    path = Path(path)
-    meta_file, weights = path / "policy.json", path / "weights.safetensors"
-    try:
-        meta = json.loads(meta_file.read_bytes())
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DataError(meta_file, f"cannot read the policy description: {e}") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise DataError(meta_file, f"not a vlndist policy (expected format {FORMAT!r})")
-    models = registry or MODELS
-    if meta.get("model") not in models:
-        raise DataError(meta_file, f"unknown model {meta.get('model')!r}; known: {', '.join(sorted(models))}")
-    vocab = Vocabulary.from_json(meta["vocab"], str(meta_file))
-    cls, config_cls = models[meta["model"]]
-    try:
-        config = config_cls(**meta["config"])
-    except (TypeError, ValueError) as e:
-        raise DataError(meta_file, f"bad model config: {e}") from None
-    policy = cls(config, len(vocab), int(meta["feature_dim"]))
-    try:
-        state = load_file(str(weights))
-    except Exception as e:  # safetensors raises its own error types for truncated or foreign files
-        raise DataError(weights, f"cannot read the weights: {e}") from None
-    try:
-        policy.load_state_dict(state, strict=True)
-    except RuntimeError as e:
-        raise DataError(weights, f"weights do not match the model: {str(e).splitlines()[0]}") from None
-    return policy, vocab, meta

@@ -1,10 +1,12 @@
 """Recurrent experience replay of id-only episodes (R2D2 burn-in and stored state, Kapturowski et al. 2019;
-R2D3 demonstration ratio, Paine et al. 2019; AVAST's recurrent replay, ``../shared/papers/``).
+R2D3 demonstration ratio, Paine et al. 2019; the recurrent replay of "AVAST: Attentive Variational State
+Tracker in a Reinforced Navigator").
 
 - :class:`EpisodeRecord` (``record.py``): one episode as ids, msgpack in and out.
 - :class:`RecurrentReplay` (``buffer.py``): FIFO episode replay over a columnar store (``store.py``):
   uniform or prioritized episodes, burn-in windows, a demonstration store sampled at ``demo_ratio``.
-- snapshots (``snapshot.py``): one checksummed msgpack message, atomic files, restore with loss counts.
+- snapshots (``snapshot.py``): the replay's ``state_dict`` as one checksummed msgpack message, atomic
+  files, restore with loss counts.
 - :func:`resimulate` (``resim.py``): a record's observations rebuilt (and checked) by stepping BatchEnv.
 """
 

@@ -7,8 +7,8 @@
   ``start - burn_in``; without one it starts at ``max(start - burn_in, 0)`` from the policy's initial state
   (R2D2's zero-state strategy, exact when it reaches the episode start: with VLN's 6-15-step episodes a
   burn-in of the window length usually does). VLN is partially observable, which is why AVAST
-  (``../shared/papers/avast-variational-state-tracker.txt``, section 4.1) replaces the transition replay
-  with a recurrent one.
+  ("AVAST: Attentive Variational State Tracker in a Reinforced Navigator", section 4.1) replaces the
+  transition replay with a recurrent one.
 - Demonstrations (R2D3, Paine et al. 2019; AVAST's RECED baseline, its section 5.2, which also reports
   that expert demonstrations did not help on unseen scans: the ratio is a knob, 0 by default): a separate
   store of expert episodes, FIFO on its own capacity, from which a ``demo_ratio`` share of every batch is drawn.
@@ -20,8 +20,9 @@
 
 Capacity is counted in decisions (steps): adding an episode evicts the oldest episodes (FIFO) until it
 fits, and the evictions are counted. Every random draw comes from one seeded PCG64 generator, so the same
-seed and the same calls give the same samples, and a snapshot (:mod:`vlndist.replay.snapshot`) holds that
-generator's state: a restored replay draws what the original would have.
+seed and the same calls give the same samples, and the replay's state (:meth:`RecurrentReplay.state_dict`,
+which a snapshot file of :mod:`vlndist.replay.snapshot` holds) includes that generator's state: a restored
+replay draws what the original would have.
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from . import snapshot
+from .codec import require, rng_from_state, rng_state
 from .record import EpisodeRecord
 from .store import EpisodeStore
 
@@ -257,42 +260,81 @@ class RecurrentReplay:
         """Bytes of the stores' arrays and lists (the replay's own memory, measured from the arrays)."""
         return sum(s.nbytes() for s in self._stores())
 
-    # --- snapshots (vlndist.replay.snapshot) ----------------------------------------------------------
-    def snapshot_bytes(self) -> bytes:
-        from .snapshot import encode
+    # --- state ----------------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """The whole replay as plain msgpack-able values: ``config``, ``counters``, ``next_id``, ``rng``
+        (the PCG64 state) and per store (``agent``, ``demo``: None without one) its
+        :meth:`EpisodeStore.state_dict` (columns in FIFO order, not one message per record: a stored decision
+        costs about 12 bytes plus a tenth of the ~45 bytes of its episode)."""
+        return {"config": dict(self.config), "counters": dict(self._count), "next_id": self._next_id,
+                "rng": rng_state(self._rng), "agent": self._agent.state_dict(),
+                "demo": None if self._demo is None else self._demo.state_dict()}
 
-        return encode(self)
+    @classmethod
+    def from_state_dict(cls, state: dict, where: str = "replay state: ") -> "RecurrentReplay":
+        """A replay built from :meth:`state_dict`'s ``state``; a bad value raises a ValueError naming
+        ``where`` and the field."""
+        cfg = require(state, "config", dict, where)
+        try:
+            replay = cls(**cfg)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{where}field 'config': {e}") from None
+        counters = require(state, "counters", dict, where)
+        for k in COUNTERS:
+            v = require(counters, k, int, where, f"counters.{k}")
+            if v < 0:
+                raise ValueError(f"{where}field 'counters.{k}': negative ({v})")
+            replay._count[k] = v
+        replay._next_id = next_id = require(state, "next_id", int, where)
+        replay._rng = rng_from_state(require(state, "rng", dict, where), where)
+        for name, store in (("agent", replay._agent), ("demo", replay._demo)):
+            st = state.get(name)
+            if store is None:
+                if st is not None:
+                    raise ValueError(f"{where}field 'demo': a demo store but demo_capacity_steps is 0")
+                continue
+            store.load_state_dict(st, where, name, next_id)
+        if replay._demo is not None and np.intersect1d(replay._agent.ids(), replay._demo.ids()).size:
+            raise ValueError(f"{where}field 'demo.id': ids shared with the agent store")
+        return replay
+
+    def load_state_dict(self, state: dict, where: str = "replay state: ") -> None:
+        """Become the replay ``state`` describes: its configuration, records, counters and RNG state. On a
+        ValueError this replay is unchanged (the state is loaded into a new one first)."""
+        self.__dict__.update(self.from_state_dict(state, where).__dict__)
+
+    # --- snapshots (vlndist.replay.snapshot: the state dict in a checksummed file envelope) -----------
+    def snapshot_bytes(self) -> bytes:
+        return snapshot.encode(self.state_dict())
 
     @classmethod
     def from_snapshot(cls, data: bytes, where: str = "replay snapshot: ") -> "RecurrentReplay":
-        from .snapshot import decode
-
-        return decode(cls, data, where)
+        return cls.from_state_dict(snapshot.decode(data, where), where)
 
     def restore(self, data: bytes) -> None:
         """Become the snapshotted replay: its configuration, records, counters and RNG state."""
-        self.__dict__.update(self.from_snapshot(data).__dict__)
+        self.load_state_dict(snapshot.decode(data), "replay snapshot: ")
 
     def save_snapshot(self, path) -> Path:
-        from .snapshot import save
-
-        return save(self, path)
+        return snapshot.save(self, path)
 
     def save_snapshot_in(self, directory, keep: int = 2) -> Path:
-        from .snapshot import save_in
-
-        return save_in(self, directory, keep)
+        """Save as ``directory/replay-<added steps>.msgpack``, keeping the ``keep`` newest."""
+        return snapshot.save_in(self, directory, self._count["added_steps"], keep)
 
     def load_snapshot(self, path) -> None:
-        from .snapshot import load
-
-        self.__dict__.update(load(type(self), path).__dict__)
+        snapshot.load(self, path)
 
     def restore_latest(self, directory, added_steps: int | None = None, added_episodes: int | None = None,
                        allow_fallback: bool = False):
-        from .snapshot import restore_latest
+        """Become the newest readable snapshot in ``directory``; a :class:`~vlndist.replay.snapshot.RestoreReport`
+        (see :func:`vlndist.replay.snapshot.restore_latest`)."""
+        return snapshot.restore_latest(self, directory, added_steps, added_episodes, allow_fallback,
+                                       counts=_added)
 
-        return restore_latest(self, directory, added_steps, added_episodes, allow_fallback)
+
+def _added(replay: RecurrentReplay) -> tuple[int, int]:
+    return replay._count["added_steps"], replay._count["added"]
 
 
 def _is_int(x) -> bool:

@@ -16,11 +16,13 @@ import numpy as np
 from .record import NO_ORACLE, EpisodeRecord
 
 
-def resimulate(env, records: list[EpisodeRecord], check: bool = True) -> tuple[list[dict], np.ndarray]:
+def resimulate(env, records: list[EpisodeRecord], check: bool = True, final: bool = False) -> tuple[list[dict], np.ndarray]:
     """Replay up to ``env.B`` records at once (slots 0..n-1; the others idle). Returns the observation
     before every decision (``obs[t]`` is the env's whole observation dict, row i belonging to record i)
-    and ``valid`` (T_max, n): row t of record i is a real decision. With ``check``, every decision's
-    viewpoint, reward and end, and the final viewpoint, must match the record."""
+    and ``valid`` (T_max, n): row t of record i is a real decision. With ``final``, ``obs`` has one more
+    entry, and row i of ``obs[T_i]`` is the state record i ended in (the env keeps a finished slot where it
+    stands): what a truncated episode bootstraps from. With ``check``, every decision's viewpoint, reward
+    and end, and the final viewpoint, must match the record."""
     n = len(records)
     if not 1 <= n <= env.B:
         raise ValueError(f"resimulate: 1..{env.B} records fit this env, got {n}")
@@ -65,10 +67,12 @@ def resimulate(env, records: list[EpisodeRecord], check: bool = True) -> tuple[l
         walks = finished.walks if len(finished) else None
         for i in np.flatnonzero(live & (T - 1 == t)):
             k = ended[int(i)]
-            final = int(local[walks[k, finished.lengths[k] - 1]])
-            if final != records[i].viewpoints[-1]:
+            end = int(local[walks[k, finished.lengths[k] - 1]])
+            if end != records[i].viewpoints[-1]:
                 raise ValueError(f"resimulate: record {records[i].instr_id}: the episode ends at local viewpoint "
-                                 f"{final}, the record says {records[i].viewpoints[-1]}")
+                                 f"{end}, the record says {records[i].viewpoints[-1]}")
+    if final:
+        out.append(obs)
     return out, valid
 
 

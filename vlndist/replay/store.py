@@ -13,6 +13,10 @@ most of its memory on object headers. Here a store keeps:
   serves prioritized sampling.
 
 Records are materialised (copies, so later evictions cannot change them) only when sampled.
+
+:meth:`EpisodeStore.state_dict` holds the columns in FIFO order plus the ring geometry (size, head), so that
+:meth:`EpisodeStore.load_state_dict` lays the slots out as they were: the sum tree, rebuilt from the
+priorities (it is a pure function of its leaves), is then the same and so are the samples.
 """
 
 from __future__ import annotations
@@ -21,7 +25,8 @@ import sys
 
 import numpy as np
 
-from .record import EpisodeRecord
+from .codec import pack_array, require, unpack_array
+from .record import LOGP_TOLERANCE, NO_ORACLE, STATE_DTYPE, EpisodeRecord
 from .sumtree import SumTree
 
 STEP_COLUMNS = {"viewpoints": np.int16, "actions": np.uint8, "behaviour_logp": np.float32,
@@ -207,11 +212,133 @@ class EpisodeStore:
         for s in self.fifo_slots().tolist():
             yield self.record(s)
 
+    def ids(self) -> np.ndarray:
+        """The stored replay ids, oldest first."""
+        return self.ep["id"][self.fifo_slots()]
+
     def nbytes(self) -> int:
         """Bytes held by the arrays (arena, slot columns, tree, states): the measured part of the memory."""
         n = sum(a.nbytes for a in self.col.values()) + sum(a.nbytes for a in self.ep.values()) + self.offset.nbytes
         n += sys.getsizeof(self.instr) + sum(s.nbytes for _, s in self.states.values())
         return n + (self.tree.tree.nbytes if self.tree is not None else 0)
+
+    # --- state ----------------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """The stored episodes as plain msgpack-able columns (arrays as :func:`codec.pack_array`), FIFO
+        order: per decision the five step columns, per episode its columns and instruction id, the
+        recurrent states of the records that carry them, and the ring's size and head."""
+        order = self.fifo_slots()
+        lengths = self.ep["steps"][order].astype(np.int64)
+        idx = _ranges(self.offset[order], lengths)
+        cols = {k: pack_array(self.ep[k][order]) for k in EPISODE_COLUMNS}
+        cols.update({k: pack_array(self.col[k][idx]) for k in STEP_COLUMNS})
+        ids = self.ep["id"][order].tolist()
+        pos = [i for i, rid in enumerate(ids) if rid in self.states]
+        states = None
+        if pos:
+            strides = [self.states[ids[i]][0] for i in pos]
+            states = {"index": pack_array(np.array(pos, dtype=np.int32)),
+                      "stride": pack_array(np.array(strides, dtype=np.uint16)),
+                      "data": pack_array(np.concatenate([self.states[ids[i]][1] for i in pos]))}
+        return {"ring": self.ring, "head": self.head, "columns": cols,
+                "instr_id": [self.instr[s] for s in order.tolist()], "states": states}
+
+    def load_state_dict(self, state: dict, where: str = "", name: str = "store", next_id: int | None = None) -> None:
+        """Replace the stored episodes with those of :meth:`state_dict`'s ``state``. Everything is checked
+        before the store changes; a bad value raises a ValueError naming ``where`` and the field
+        (``<name>.<field>``). ``next_id``: the replay's next id, which every stored id must be below."""
+        def fail(f, msg):
+            raise ValueError(f"{where}field '{name}.{f}': {msg}")
+
+        def arr(cols, k, dtype):
+            return unpack_array(cols.get(k), f"{name}.{k}", np.dtype(dtype).str, 1, where)
+
+        if not isinstance(state, dict):
+            raise ValueError(f"{where}field {name!r}: missing or not a map")
+        cols = require(state, "columns", dict, where, f"{name}.columns")
+        ep = {k: arr(cols, k, d) for k, d in EPISODE_COLUMNS.items()}
+        n = len(ep["id"])
+        for k, a in ep.items():
+            if len(a) != n:
+                fail(k, f"{len(a)} entries for {n} episodes")
+        T = ep["steps"].astype(np.int64)
+        total = int(T.sum())
+        step = {k: arr(cols, k, d) for k, d in STEP_COLUMNS.items()}
+        for k, a in step.items():
+            if len(a) != total:
+                fail(k, f"{len(a)} entries for {total} steps (the sum of 'steps')")
+        if n and T.min() < 1:
+            fail("steps", "an episode with no decisions")
+        if total > self.capacity:
+            fail("steps", f"{total} steps stored, above the capacity {self.capacity}")
+        ids = ep["id"]
+        if n and (ids.min() < 0 or (np.diff(ids) <= 0).any() or (next_id is not None and ids.max() >= next_id)):
+            bound = "..." if next_id is None else f"next_id={next_id}"
+            fail("id", f"ids must increase (FIFO order) within [0, {bound})")
+        if n and ep["episode"].min() < 0:
+            fail("episode", "negative episode index")
+        if (step["viewpoints"] < 0).any():
+            fail("viewpoints", "negative viewpoint index")
+        if (ep["final_viewpoint"] < 0).any():
+            fail("final_viewpoint", "negative viewpoint index")
+        if (step["actions"] == NO_ORACLE).any():
+            fail("actions", f"{NO_ORACLE} is reserved")
+        if not np.isfinite(step["behaviour_logp"]).all() or (step["behaviour_logp"] > LOGP_TOLERANCE).any():
+            fail("behaviour_logp", "log-probabilities must be finite and <= 0")
+        if not np.isfinite(step["rewards"]).all():
+            fail("rewards", "not finite")
+        if not np.isfinite(ep["priority"]).all() or (ep["priority"] < 0).any():
+            fail("priority", "priorities must be finite and >= 0")
+        instr = require(state, "instr_id", list, where, f"{name}.instr_id")
+        if len(instr) != n or not all(isinstance(s, str) and s for s in instr):
+            fail("instr_id", f"expected {n} non-empty strings")
+        ring = require(state, "ring", int, where, f"{name}.ring")
+        head = require(state, "head", int, where, f"{name}.head")
+        if ring < max(n, 1) or ring != _pow2(ring):
+            fail("ring", f"{ring} is not a power of two >= {n}")
+        if not 0 <= head < ring:
+            fail("head", f"{head} outside the ring of {ring}")
+        states = _load_states(state.get("states"), T, ids, where, name)
+
+        # lay the store out as it was: same ring geometry, so the same sum tree and the same samples
+        self._alloc_slots(ring)
+        slots = (head + np.arange(n)) % ring
+        for k in EPISODE_COLUMNS:
+            self.ep[k][slots] = ep[k]
+        self._alloc_arena(min(self.max_arena, max(4096, total + total // 3 + 1)))
+        for k in STEP_COLUMNS:
+            self.col[k][:total] = step[k]
+        self.offset[slots] = np.cumsum(T) - T
+        for s, iid in zip(slots.tolist(), instr):
+            self.instr[s] = sys.intern(iid)
+        self.states = states
+        self.head, self.n, self.steps, self.wpos = head, n, total, total
+        if self.tree is not None:
+            leaves = np.zeros(ring)
+            leaves[slots] = self.leaf_value(ep["priority"])
+            self.tree = SumTree.from_leaves(leaves)
+
+
+def _load_states(st, T: np.ndarray, ids: np.ndarray, where: str, name: str) -> dict:
+    """``state_dict``'s ``states`` (or None) back to ``{id: (stride, (K, H) float16)}``, checked."""
+    if st is None:
+        return {}
+    if not isinstance(st, dict):
+        raise ValueError(f"{where}field '{name}.states': expected a map or nil")
+    index = unpack_array(st.get("index"), f"{name}.states.index", "<i4", 1, where).astype(np.int64)
+    stride = unpack_array(st.get("stride"), f"{name}.states.stride", "<u2", 1, where).astype(np.int64)
+    data = unpack_array(st.get("data"), f"{name}.states.data", STATE_DTYPE, 2, where)
+    if len(stride) != len(index) or (index.size and (index.min() < 0 or index.max() >= len(T)
+                                                     or (np.diff(index) <= 0).any())):
+        raise ValueError(f"{where}field '{name}.states.index': not increasing episode positions, one per "
+                         "'states.stride' entry")
+    if (stride < 1).any():
+        raise ValueError(f"{where}field '{name}.states.stride': strides must be >= 1")
+    rows = -(-T[index] // stride)
+    if rows.sum() != len(data) or not np.isfinite(data).all():
+        raise ValueError(f"{where}field '{name}.states.data': {len(data)} rows, expected {int(rows.sum())} finite rows")
+    ends = np.cumsum(rows)
+    return {int(ids[i]): (int(s), data[e - r:e].copy()) for i, s, r, e in zip(index, stride, rows, ends)}
 
 
 def _pow2(n: int) -> int:

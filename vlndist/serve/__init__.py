@@ -1,11 +1,13 @@
 """Policy inference over HTTP (issue 7): one FastAPI app (:mod:`vlndist.serve.app`) run by uvicorn in one
 process (:mod:`vlndist.serve.cli`) or by Ray Serve (:mod:`vlndist.serve.ray_app`).
 
-- :mod:`.engine`: the loaded policy, graph and features; builds one decision's inputs and runs a batch of
-  decisions in one policy forward;
+- :mod:`.engine`: the loaded policy, graph and features, composing :mod:`.batch_forward` (a batch of
+  decisions in one policy forward), :mod:`.graph_episodes` (``/v1/navigate`` and ``/v1/act`` on a known
+  graph), :mod:`.robot` (``/v1/act`` on client features) and :mod:`.validation` (checks of client input);
 - :mod:`.batching`: the in-process dynamic batcher (Ray Serve uses ``@serve.batch`` instead);
 - :mod:`.state`: the client-held ``/v1/act`` state, msgpack signed with HMAC-SHA256;
 - :mod:`.schemas`: request bodies (pydantic) and the field-naming validation errors;
 - :mod:`.metrics`: Prometheus text exposition (requests, latency, batch sizes, errors by kind);
-- :mod:`.loading`: a run directory or an MLflow model URI -> an engine, without unpickling anything.
+- :mod:`.loading`: a run directory or an MLflow model URI -> a policy source and an engine, without
+  unpickling anything.
 """

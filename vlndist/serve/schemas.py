@@ -3,7 +3,7 @@
 
 Bodies arrive as JSON or msgpack and are parsed by :func:`vlndist.serve.app.read_body`, then validated here
 with ``extra="forbid"`` and strict types (``"1.5"`` is not a number, ``true`` is not an int). Array-valued
-features are checked for size and finiteness with numpy in :mod:`vlndist.serve.engine` (faster than
+features are checked for size and finiteness with numpy in :mod:`vlndist.serve.validation` (faster than
 per-element validation, and the message still names the field and index)."""
 
 from __future__ import annotations

@@ -11,8 +11,8 @@ import json
 import math
 from pathlib import Path
 
-from . import metrics
-from .data import DataDir, DataError, Episode
+from .. import metrics
+from ..data import DataDir, DataError, Episode
 
 
 def episode_record(data: DataDir, episode: Episode, walk: list[int]) -> dict:

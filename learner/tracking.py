@@ -1,0 +1,74 @@
+"""The MLflow run of a training: parameters, metrics, artifacts and the selected policy as an MLflow model."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .config import TrainConfig
+
+
+class Tracker:
+    """MLflow run of a training (SQLite store in the run directory unless a URI is given)."""
+
+    def __init__(self, run_dir: Path, config: TrainConfig, uri: str | None, run_id: str | None = None):
+        import mlflow
+
+        self.mlflow = mlflow
+        # mlflow.set_tracking_uri also sets MLFLOW_TRACKING_URI; end() puts it back, so a second training
+        # in the same process does not log into this run's store
+        self._env_uri = os.environ.get("MLFLOW_TRACKING_URI")
+        uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{run_dir / 'mlflow' / 'mlflow.db'}"
+        (run_dir / "mlflow").mkdir(parents=True, exist_ok=True)
+        mlflow.set_tracking_uri(uri)
+        exp = mlflow.get_experiment_by_name(config.name)
+        exp_id = exp.experiment_id if exp else mlflow.create_experiment(
+            config.name, artifact_location=(run_dir / "mlflow" / "artifacts").as_uri())
+        if run_id is not None:  # a resumed training continues its MLflow run
+            self.run = mlflow.start_run(run_id=run_id)
+            return
+        self.run = mlflow.start_run(experiment_id=exp_id, run_name=run_dir.name)
+        flat = {}
+
+        def walk(prefix, value):
+            if isinstance(value, dict):
+                for k, v in value.items():
+                    walk(f"{prefix}{k}.", v)
+            else:
+                flat[prefix[:-1]] = str(value)[:500]
+        walk("", config.to_dict())
+        mlflow.log_params(flat)
+
+    def log(self, values: dict, step: int) -> None:
+        clean = {k: float(v) for k, v in values.items() if v is not None and np.isfinite(v)}
+        if clean:
+            self.mlflow.log_metrics(clean, step=step)
+
+    def artifact(self, path: Path, sub: str | None = None) -> None:
+        self.mlflow.log_artifact(str(path), sub)
+
+    def log_policy(self, run_dir: Path, register: str = "", alias: str = "") -> str:
+        """The selected policy (``RUN/policy``) as an MLflow models-from-code pyfunc (weights: the safetensors
+        artifact, so loading runs no pickled code); registered as ``register`` with ``alias`` when asked.
+        Returns the model URI."""
+        from vlndist.serve import mlflow_model
+
+        info = self.mlflow.pyfunc.log_model(
+            name="policy", python_model=mlflow_model.__file__,
+            artifacts={"policy": str(run_dir / "policy"), "config": str(run_dir / "config.yaml")},
+            pip_requirements=["vlndist"], registered_model_name=register or None)
+        if register:
+            version = info.registered_model_version
+            if alias:
+                self.mlflow.MlflowClient().set_registered_model_alias(register, alias, version)
+            return f"models:/{register}@{alias}" if alias else f"models:/{register}/{version}"
+        return info.model_uri
+
+    def end(self, status: str = "FINISHED") -> None:
+        self.mlflow.end_run(status=status)
+        if self._env_uri is None:
+            os.environ.pop("MLFLOW_TRACKING_URI", None)
+        else:
+            os.environ["MLFLOW_TRACKING_URI"] = self._env_uri

@@ -1,0 +1,90 @@
+"""The data part of a training config, and where it resolves to: a small spec every process can rebuild.
+
+:class:`DataSpec` names a data directory (a path, ``r2r`` for the real R2R-format directory, or ``synthetic``
+for a generated world with its seed and options); :meth:`DataSpec.resolve` finds it, generating a synthetic
+world under the cache on first use. :class:`FeatureSpec` says how observations become feature vectors
+(the object back-end's size, vocabulary, room-word handling and weighting) and gives the FeatureStore's
+options for a data directory.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .dataset import DataDir
+from .features import object_vocabulary
+from .paths import bytes_digest, cache_dir, r2r_dir
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """``data``: a directory, ``"r2r"`` (``$VLNDIST_R2R_DIR``, else ``../shared/data/r2r`` beside the
+    checkout) or ``"synthetic"``; ``synthetic_seed`` / ``synthetic``: the generated world's seed and its
+    SynthConfig fields (empty: the default world)."""
+
+    data: str = "synthetic"
+    synthetic_seed: int = 0
+    synthetic: dict = field(default_factory=dict, hash=False)
+
+    def resolve(self) -> Path:
+        """The data directory; a synthetic world is generated under the cache directory on first use."""
+        if self.data == "r2r":
+            path = r2r_dir()
+            if path is None or not (path / "connectivity").is_dir():
+                raise FileNotFoundError("config data: r2r needs an R2R-format directory: set VLNDIST_R2R_DIR (now "
+                                        f"{os.environ.get('VLNDIST_R2R_DIR') or 'unset'}; ../shared/data/r2r beside "
+                                        "the checkout is the default)")
+            return path
+        if self.data != "synthetic":
+            path = Path(self.data).expanduser().resolve()
+            if not (path / "connectivity").is_dir():
+                raise FileNotFoundError(f"data directory {path} (config key 'data') has no connectivity/ folder")
+            return path
+        from .synth import SynthConfig, generate_world
+
+        name = f"synthetic-seed{self.synthetic_seed}"
+        if self.synthetic:  # a non-default world: its own directory, named by its options
+            name += "-" + bytes_digest(json.dumps(self.synthetic, sort_keys=True).encode())[:12]
+        path = cache_dir("worlds") / name
+        if not (path / "world.json").is_file():
+            generate_world(path, SynthConfig(**self.synthetic), seed=self.synthetic_seed, overwrite=True)
+        return path
+
+
+@dataclass(frozen=True)
+class FeatureSpec:
+    """The object feature back-end: ``dim`` features; ``vocab`` ``"train"`` (one index per object token of
+    the training split's houses) or ``"hash"``; ``room_prefix`` and ``weighting`` as FeatureStore takes them."""
+
+    dim: int = 256
+    vocab: str = "train"
+    room_prefix: str = "token"
+    weighting: str = "area"
+
+    def options(self, data: DataDir, train_split: str) -> dict:
+        """The FeatureStore options: its size and, unless hashing, the token vocabulary of the training
+        split's houses (saved with the policy, so other data directories map tokens the same way);
+        room_prefix and weighting only where they differ from the defaults, so older policies read the same."""
+        options = {"dim": self.dim}
+        if self.room_prefix != "token":
+            options["room_prefix"] = self.room_prefix
+        if self.weighting != "area":
+            options["weighting"] = self.weighting
+        if self.vocab == "train":
+            scans = sorted({e.scan for e in data.episodes(train_split)})
+            options["vocab"] = object_vocabulary(data.root / "objects", scans, self.dim, self.room_prefix)
+        return options
+
+
+def feature_words(vocab, feature_options: dict) -> np.ndarray:
+    """(feature_dim,) instruction-vocabulary id of each object-feature index's token (0 where the token is
+    not an instruction word, and for hashed features, whose indices stand for no single token)."""
+    words = np.zeros(feature_options["dim"], dtype=np.int64)
+    for token, d in (feature_options.get("vocab") or {}).items():
+        words[d] = vocab.stoi.get(token, 0)
+    return words

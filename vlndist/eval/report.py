@@ -1,0 +1,116 @@
+"""What an evaluation leaves behind: the files of a split (``metrics.json``, ``results.json``), its metrics in
+MLflow (the keys of :data:`vlndist.metrics.SUMMARY_KEYS`, under a prefix), and pictures of chosen episodes.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from .. import metrics
+from ..data import DataDir
+from ..data.paths import atomic_write_bytes
+from .scoring import json_summary, write_results
+
+
+def eval_metrics(prefix: str, summary: dict) -> dict:
+    """``{prefix/key: value}`` of a pooled summary, for every key of :data:`vlndist.metrics.SUMMARY_KEYS`."""
+    return {f"{prefix}/{k}": summary.get(k) for k in metrics.SUMMARY_KEYS}
+
+
+def record_evaluation(run: Path, split: str, summary: dict, trajectories: dict, tracker, step: int) -> None:
+    """A final evaluation of a training run: RUN/eval/<split>/metrics.json and results.json, and its metrics
+    (``eval/<split>/<key>``) and metrics.json artifact through the run's tracker."""
+    d = Path(run) / "eval" / split
+    d.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(d / "metrics.json", json_summary(summary).encode())
+    write_results(d / "results.json", trajectories)
+    tracker.log(eval_metrics(f"eval/{split}", summary), step)
+    tracker.artifact(d / "metrics.json", f"eval/{split}")
+
+
+def protocol_tag(env: dict) -> str:
+    """A short name of the protocol for MLflow keys: ``tree-k5``, ``panoramic-fe2``, ``tree-k5-fe2-noreturn``."""
+    tag = env["action_space"] + (f"-k{env['tree_k']}" if env["action_space"] == "tree" else "")
+    if env.get("forced_errors"):
+        tag += f"-fe{env['forced_errors']}" + ("" if env.get("forced_return", True) else "-noreturn")
+    return tag
+
+
+# --- pictures -------------------------------------------------------------------------------------------
+def _world_rooms(data_dir: Path) -> dict:
+    """scan -> room records of a synthetic world (empty for real data)."""
+    path = data_dir / "world.json"
+    if not path.is_file():
+        return {}
+    try:
+        world = json.loads(path.read_text())
+        return {s: v.get("rooms", []) for s, v in world.get("scans", {}).items()}
+    except (OSError, ValueError, AttributeError):
+        return {}
+
+
+def pick_episodes(records: list[dict], n: int) -> list[dict]:
+    """Episodes worth a picture: the most backtracks first (deprecated branches to see), then a mix of a
+    success and a failure; ties by instr_id so the choice is reproducible."""
+    if n <= 0:
+        return []
+    by_bt = sorted(records, key=lambda r: (-r["backtracks"], r["instr_id"]))
+    chosen = by_bt[: max(1, n - 2)]
+    for want in (1.0, 0.0):
+        if len(chosen) >= n:
+            break
+        rest = [r for r in sorted(records, key=lambda r: r["instr_id"]) if r["sr"] == want and r not in chosen]
+        if rest:
+            chosen.append(rest[0])
+    for r in by_bt:
+        if len(chosen) >= n:
+            break
+        if r not in chosen:
+            chosen.append(r)
+    return chosen
+
+
+def episode_pictures(data: DataDir, split: str, trajectories: dict, records: list[dict], out: Path,
+                     n: int = 3) -> list[Path]:
+    from .. import plots
+
+    episodes = {e.instr_id: e for e in data.episodes(split)}
+    rooms = _world_rooms(data.root)
+    paths = []
+    for rec in pick_episodes(records, n):
+        ep = episodes[rec["instr_id"]]
+        scan, gold = data.resolve(ep)
+        walk = [scan.index[v] for v in trajectories[ep.instr_id]]
+        title = (f"{ep.instr_id} ({ep.scan})  SR {rec['sr']:.0f}  NE {rec['ne']:.2f} m  TL {rec['tl']:.1f} m  "
+                 f"#BT {rec['backtracks']}  nDTW {rec['ndtw']:.2f}  identified nDTW {rec['identified_ndtw']:.2f}")
+        safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in ep.instr_id)
+        paths.append(plots.episode_figure(out / f"episode-{safe}.png", scan, gold, walk, title=title,
+                                          instruction=ep.instruction, rooms=rooms.get(ep.scan),
+                                          success=bool(rec["sr"])))
+    return paths
+
+
+# --- MLflow ----------------------------------------------------------------------------------------------
+def log_to_mlflow(source, out: Path, result, step: int = 0) -> str | None:
+    """Artifacts (pictures, metrics.json, eval.json) and metrics of ``result`` on the source's MLflow run.
+    Returns the run id logged to, None when none is known."""
+    if not (source.tracking_uri and source.run_id):
+        return None
+    from mlflow import MlflowClient
+    from mlflow.entities import Metric
+
+    client = MlflowClient(tracking_uri=source.tracking_uri)
+    sub = f"eval/{out.name}"
+    for p in sorted(out.iterdir()):
+        if p.suffix in (".png",) or p.name in ("metrics.json", "eval.json"):
+            client.log_artifact(source.run_id, str(p), sub)
+    tag = protocol_tag(result.env)
+    now = int(time.time() * 1000)
+    values = [Metric(f"evalcli/{result.split}/{tag}/{k}", float(v), now, step)
+              for k in metrics.SUMMARY_KEYS
+              if isinstance((v := result.summary.get(k)), (int, float)) and v == v and abs(v) != float("inf")]
+    if values:
+        client.log_batch(source.run_id, metrics=values)
+    return source.run_id
