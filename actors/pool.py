@@ -156,11 +156,11 @@ class Collector:
     weights), and the episodes received and not yet trained on, filtered by phase and policy lag."""
 
     def __init__(self, pool: RolloutPool, per_worker: int, max_policy_lag: int, counters: dict):
-        self.pool, self.per_worker, self.max_lag, self.counters = pool, per_worker, max_policy_lag, counters
+        self.pool, self.per_worker, self.max_lag, self.counts = pool, per_worker, max_policy_lag, counters
         self.request = {"mode": "teacher", "beta": 0.0, "tag": -1}
         self.weights = (0, None)  # (version, ObjectRef), one ray.put per version
         self.waiting: list = []  # (version, record, metrics)
-        self.episodes = 0
+        self.episodes_done = 0  # episodes received
         self.window = (0, time.time())  # env steps received since the last throughput reading, and when
 
     def publish(self, version: int, state_dict: dict) -> None:
@@ -185,7 +185,7 @@ class Collector:
     def gather(self, n: int, version: int) -> list:
         """``n`` (version, record, metrics) episodes of the current phase, acted by a policy at most
         ``max_policy_lag`` versions behind ``version`` (any version for teacher data)."""
-        mode, tag, c = self.request["mode"], self.request["tag"], self.counters
+        mode, tag, c = self.request["mode"], self.request["tag"], self.counts
         while True:
             if mode != "teacher":
                 keep = [e for e in self.waiting if version - e[0] <= self.max_lag]
@@ -199,7 +199,7 @@ class Collector:
             if frag is None:
                 continue
             self.window = (self.window[0] + frag.steps, self.window[1])
-            self.episodes += len(frag.records)
+            self.episodes_done += len(frag.records)
             if frag.tag != tag:
                 c["rollout/dropped_phase_fragments"] += 1
             elif mode != "teacher" and version - frag.version > self.max_lag:

@@ -121,6 +121,10 @@ class EvaluatorActor:
     def __init__(self, spec: WorkerSpec, threads: int = 1, data: tuple | None = None):
         self.worker = _worker_here(spec, threads, data)
 
+    def ready(self) -> bool:
+        """Answers once the actor is placed and built (the driver bounds how long it waits for that)."""
+        return True
+
     def evaluate(self, version: int, weights: list, limit: int = 0) -> tuple[dict, dict]:
         """(summary, instr_id -> trajectory) of the first ``limit`` instructions (0: all); ``weights`` is
         ``[ObjectRef]`` of a state dict."""

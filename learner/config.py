@@ -23,6 +23,9 @@ from vlndist.env.config import EnvConfig
 # Phase fields an algorithm reads when it lists them in its phase_options (vlndist.algos.base.Algorithm)
 ALGORITHM_OPTIONS = ("beta0", "beta_min", "il_weight", "critic_warmup", "label_smoothing")
 LR_SCHEDULES = ("constant", "cosine")
+# what only Ray mode reads: how many actors, their resources, their messages, the lag and failures it accepts
+RAY_OPTIONS = ("workers", "worker_cpus", "worker_threads", "evaluator_cpus", "fragment_episodes", "max_policy_lag",
+               "max_worker_failures")
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
 
@@ -163,7 +166,7 @@ class TrainConfig:
     sac_target_entropy: float = 0.98
     register_model: str = ""  # MLflow registry: register the selected policy under this name ("" = do not)
     register_alias: str = "champion"  # ... and point this alias at the new version
-    # --- distributed training on Ray (learner/distributed.py); ignored by local mode ---------------------
+    # --- distributed training on Ray (learner/distributed.py); local mode refuses them (RAY_OPTIONS) ------
     workers: int = 2  # rollout worker actors
     worker_cpus: float = 1.0  # CPUs Ray reserves per rollout worker (fractions allowed)
     worker_threads: int = 1  # torch threads per rollout worker and evaluator
@@ -253,6 +256,12 @@ class TrainConfig:
     def feature_spec(self) -> FeatureSpec:
         """How observations become features (the ``feature_*`` keys)."""
         return FeatureSpec(self.feature_dim, self.feature_vocab, self.feature_room_prefix, self.feature_weighting)
+
+    def ray_options_set(self) -> list[str]:
+        """The Ray-mode keys (actor placement, fragments, policy lag, failures) this config sets to other than
+        their defaults, as ``key=value``: local mode, which runs one worker in its own process, refuses them."""
+        defaults = {f.name: f.default for f in fields(TrainConfig) if f.name in RAY_OPTIONS}
+        return [f"{k}={getattr(self, k)!r}" for k in RAY_OPTIONS if getattr(self, k) != defaults[k]]
 
     def to_dict(self) -> dict:
         d = asdict(self)

@@ -15,7 +15,7 @@ import math
 import os
 from pathlib import Path
 
-from actors.pool import Collector, RolloutPool, WorkerFailures
+from actors.pool import STALL_S, Collector, RolloutPool, WorkerFailures
 from actors.rollout import Episode
 from actors.replay_client import RemoteReplay
 
@@ -50,41 +50,24 @@ def in_ray_job() -> bool:
     return bool(os.environ.get("RAY_JOB_ID") or os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR"))
 
 
-class RaySource:
+class RaySource(Collector):
     """The rollout actors' fragments (a :class:`Collector` over a :class:`RolloutPool`) as the loop's episode
     source and weight publisher."""
 
-    def __init__(self, collector: Collector, pool: RolloutPool, counters: dict):
-        self.collector, self.pool, self.shared = collector, pool, counters
-
-    @property
-    def episodes_done(self) -> int:
-        return self.collector.episodes
-
-    @episodes_done.setter
-    def episodes_done(self, n: int) -> None:
-        self.collector.episodes = n
-
-    def start(self, mode: str, beta: float, tag: int) -> None:
-        self.collector.start(mode, beta, tag)
-
     def take(self, n: int, version: int) -> list:
-        return [Episode(record, m) for _, record, m in self.collector.gather(n, version)]
+        return [Episode(record, m) for _, record, m in self.gather(n, version)]
 
     def demonstrations(self, n: int) -> list:
         import ray
 
         return ray.get(self.pool.actors[0].collect.remote(n, "teacher", 0.0, -2, -1, [])).records
 
-    def publish(self, version: int, weights: dict) -> None:
-        self.collector.publish(version, weights)
-
     def restart(self, step: int) -> None:
         pass  # the actors' streams run on; a resumed Ray run continues from the checkpoint, not exactly
 
     def counters(self) -> dict:
-        return {**{c: self.shared.get(c, 0) for c in COUNTERS}, "workers/restarts": self.pool.restarts,
-                "rollout/steps_per_s": self.collector.steps_per_s(), "rollout/episodes": self.collector.episodes,
+        return {**{c: self.counts.get(c, 0) for c in COUNTERS}, "workers/restarts": self.pool.restarts,
+                "rollout/steps_per_s": self.steps_per_s(), "rollout/episodes": self.episodes_done,
                 "env/candidates_dropped": sum(self.pool.dropped_candidates)}
 
 
@@ -100,8 +83,16 @@ class RayEvaluators:
         from actors.remote import make_evaluator_actor
 
         if split not in self.actors:
-            self.actors[split] = make_evaluator_actor(self.spec.evaluator(split), cpus=self.config.evaluator_cpus,
-                                                      threads=self.config.worker_threads, data=self.data)
+            actor = make_evaluator_actor(self.spec.evaluator(split), cpus=self.config.evaluator_cpus,
+                                         threads=self.config.worker_threads, data=self.data)
+            try:
+                ray.get(actor.ready.remote(), timeout=STALL_S)
+            except ray.exceptions.GetTimeoutError:
+                ray.kill(actor)
+                raise TimeoutError(f"the evaluator of split {split!r} was not placed within {STALL_S:.0f} s: it needs "
+                                   f"evaluator_cpus={self.config.evaluator_cpus:g} CPUs free beside the rollout "
+                                   "workers (config keys evaluator_cpus, workers, worker_cpus)") from None
+            self.actors[split] = actor
         return ray.get(self.actors[split].evaluate.remote(version, [ray.put(weights)], limit))
 
     def close(self) -> None:
@@ -132,8 +123,7 @@ class RayTransport(Transport):
 
         self.pool = RolloutPool(make_worker, config.workers, config.max_worker_failures, say)
         per_worker = config.fragment_episodes or math.ceil(config.batch_episodes / config.workers)
-        collector = Collector(self.pool, per_worker, config.max_policy_lag, self.counters_)
-        self.source = self.publisher = RaySource(collector, self.pool, self.counters_)
+        self.source = self.publisher = RaySource(self.pool, per_worker, config.max_policy_lag, self.counters_)
         self.evaluator = RayEvaluators(setup, config, self.data)
         self.remote_replay: RemoteReplay | None = None
 

@@ -27,27 +27,25 @@ class LocalSource:
         self.worker, self.seed = worker, seed
         self.mode, self.beta = "teacher", 1.0
         self.rollout_s = self.rollout_steps = 0.0
-
-    @property
-    def episodes_done(self) -> int:
-        return self.worker.episodes_done
-
-    @episodes_done.setter
-    def episodes_done(self, n: int) -> None:
-        self.worker.episodes_done = n
+        self.episodes_done = 0  # episodes the worker finished (a resumed run starts from its checkpoint's)
 
     def start(self, mode: str, beta: float, tag: int) -> None:
         self.mode, self.beta = mode, beta
 
     def take(self, n: int, version: int) -> list:
         t = time.time()
-        episodes = self.worker.run(n, self.mode, beta=self.beta)[:n]
+        episodes = self.run(n, self.mode, self.beta)[:n]
         self.rollout_s += time.time() - t
         self.rollout_steps += sum(e.record.steps for e in episodes)
         return episodes
 
     def demonstrations(self, n: int) -> list:
-        return [e.record for e in self.worker.run(n, "teacher")]
+        return [e.record for e in self.run(n, "teacher", 1.0)]
+
+    def run(self, n: int, mode: str, beta: float) -> list:
+        episodes = self.worker.run(n, mode, beta=beta)
+        self.episodes_done += len(episodes)
+        return episodes
 
     def publish(self, version: int, weights: dict) -> None:
         self.worker.set_weights(weights, version)
@@ -67,7 +65,7 @@ class LocalSource:
         steps_per_s = self.rollout_steps / max(1e-9, self.rollout_s)
         self.rollout_s = self.rollout_steps = 0.0
         return {**{c: 0 for c in COUNTERS}, "rollout/steps_per_s": steps_per_s,
-                "rollout/episodes": self.worker.episodes_done,
+                "rollout/episodes": self.episodes_done,
                 "env/candidates_dropped": self.worker.env.dropped_candidates}
 
 
@@ -99,6 +97,13 @@ class LocalTransport(Transport):
 def train(config: TrainConfig, out: Path | None = None, tracking_uri: str | None = None, quiet: bool = False,
           resume: bool = False) -> dict:
     """Train as the config says in this process; returns {split: summary} of the final evaluation. With
-    ``resume``, continue the run in ``out`` from its newest good checkpoint."""
+    ``resume``, continue the run in ``out`` from its newest good checkpoint. A config that sets Ray-mode
+    keys (``workers``, ``worker_cpus``, ...) is refused before anything is written: this mode has one worker
+    in this process, so they would be silently ignored."""
+    ray_only = config.ray_options_set()
+    if ray_only:
+        raise ValueError(f"config {', '.join(ray_only)}: Ray-mode options, which local mode (one rollout worker in "
+                         "this process) cannot honour; train on Ray with --address (auto, ray://HOST:PORT, or "
+                         "local for a Ray on this machine), or leave them at their defaults")
     setup = prepare_run(config, out)
     return run_training(config, setup, LocalTransport(config, setup), tracking_uri, resume=resume, quiet=quiet)

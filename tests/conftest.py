@@ -20,6 +20,17 @@ def _isolated_cache(tmp_path_factory):
     yield
 
 
+@pytest.fixture(scope="module")
+def local_ray():
+    """A local Ray with two CPUs for the tests of one module (``ray.init(num_cpus=2)``)."""
+    ray = pytest.importorskip("ray")
+    if ray.is_initialized():
+        ray.shutdown()
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
 @pytest.fixture(scope="session")
 def r2r() -> Path:
     path = r2r_dir()

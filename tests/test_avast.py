@@ -20,7 +20,7 @@ from vlndist.env.config import EnvConfig
 from vlndist.models import InputBuilder, stack_observations
 from vlndist.models.avast import (AVAST, AVASTConfig, TiledLinear, gaussian_kl, gaussian_logp, keyed_normal,
                                   tile_angle)
-from vlndist.models.core import load_policy
+from vlndist.models import load_policy
 from vlndist.models.inputs import StepInputs
 
 B, C, N, D, L = 3, 5, 6, 16, 7

@@ -27,15 +27,6 @@ RAY_FIT = ["worker_cpus=0.5", "evaluator_cpus=0.5", "workers=2", "torch_threads=
 RAY_ONLY = ("replay/",)
 
 
-@pytest.fixture(scope="module")
-def local_ray():
-    if ray.is_initialized():
-        ray.shutdown()
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield
-    ray.shutdown()
-
-
 def run_files(run: Path) -> set[str]:
     """The run directory's files, except the inside of the MLflow store (named by run and model ids)."""
     out = set()
@@ -145,3 +136,10 @@ def test_an_algorithm_registered_outside_the_package_trains_through_the_loop(mod
     assert 0 <= mrun.data.metrics["eval/val_seen/sr"] <= 1
     with pytest.raises(ValueError, match="phase beta_min=0.1 is invalid for algo='counting_imitation'"):
         load_config(SMOKE, ["phases=[{algo: counting_imitation, updates: 5, beta_min: 0.1}]"])
+
+
+def test_local_mode_refuses_what_only_ray_mode_does(tmp_path):
+    for key in ("workers=4", "max_policy_lag=0", "worker_cpus=0.5"):
+        with pytest.raises(ValueError, match=f"config {key}: Ray-mode options.*--address"):
+            train(load_config(SMOKE, [key]), tmp_path / "run", quiet=True)
+        assert not (tmp_path / "run").exists()  # refused before anything is written

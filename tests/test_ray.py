@@ -32,15 +32,6 @@ SMALL = ["phases=[{algo: bc, updates: 4}, {algo: dagger, updates: 3}, {algo: rei
          "eval_splits=[val_seen]", "time_budget_s=60"]
 
 
-@pytest.fixture(scope="module")
-def local_ray():
-    if ray.is_initialized():
-        ray.shutdown()
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield
-    ray.shutdown()
-
-
 def mlflow_run(run_dir: Path, name: str = "smoke"):
     import mlflow
 
@@ -212,7 +203,7 @@ def test_collector_drops_fragments_past_the_policy_lag_and_of_old_phases(monkeyp
     c.start("teacher", 0.0, tag=2)  # a new phase: the leftover v10 episode is discarded
     batch = c.gather(2, version=11)  # teacher data has no policy lag
     assert [v for v, _, _ in batch] == [0, 0] and counters["lag/dropped_fragments"] == 1
-    assert c.episodes == 12 and c.steps_per_s() > 0
+    assert c.episodes_done == 12 and c.steps_per_s() > 0
 
 
 def _records(n: int, seed: int = 0):
@@ -451,3 +442,17 @@ def test_ray_job_submit_runs_the_learner(tmp_path):
     import shutil
 
     shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+def test_an_evaluator_that_cannot_be_placed_fails_in_bounded_time_naming_its_cpus(local_ray, tmp_path, monkeypatch):
+    import learner.distributed as distributed
+
+    monkeypatch.setattr(distributed, "STALL_S", 5.0)
+    config = load_config(ROOT / "configs" / "smoke.yaml", SMALL + ["evaluator_cpus=3", "eval_every=2",
+                                                                    "phases=[{algo: bc, updates: 2}]"])
+    t = time.time()
+    with pytest.raises(TimeoutError, match="evaluator of split 'val_seen' was not placed within 5 s.*evaluator_cpus=3"):
+        train_distributed(config, tmp_path / "run", quiet=True)
+    assert time.time() - t < 120
+    _, run = mlflow_run(tmp_path / "run")
+    assert run.info.status == "FAILED"

@@ -152,7 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value (repeatable)")
     t.add_argument("--out", help="run directory (default: $VLNDIST_RUNS/<name>-<time>, VLNDIST_RUNS=./runs)")
     t.add_argument("--tracking-uri", help="an MLflow tracking URI (default: SQLite in the run directory)")
-    t.add_argument("--address", help="train on a Ray cluster: auto, or ray://HOST:PORT (default: one process)")
+    t.add_argument("--address", help="train on Ray: auto (the running cluster), local (a new Ray on this machine) "
+                                     "or ray://HOST:PORT (default: one process, no Ray)")
     t.set_defaults(func=_train)
 
     from .eval.command import add_eval_parser

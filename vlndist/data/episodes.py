@@ -11,12 +11,11 @@ scans, and ``train_rest`` / ``val_seen_rest`` are train / val_seen without them.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import DataError
+from .errors import DataError, parse_json_array
 
 STANDARD_SPLITS = ("train", "val_seen", "val_unseen", "test")
 
@@ -83,12 +82,7 @@ def load_split(data_dir: Path, split: str) -> list[Episode]:
 
 def parse_annotations(raw: bytes, path: Path) -> list[Episode]:
     """Validate and expand one annotation file; a DataError names the file, the record and the value."""
-    try:
-        data = json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DataError(path, f"not valid JSON: {e}") from None
-    if not isinstance(data, list):
-        raise DataError(path, f"expected a JSON array of episodes, got {type(data).__name__}")
+    data = parse_json_array(raw, path, "episodes")
     out: list[Episode] = []
     seen: set[int] = set()
     for i, rec in enumerate(data):

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from .. import metrics
 from ..data import DataDir, DataError, Episode
+from ..data.errors import parse_json_array
 
 
 def episode_record(data: DataDir, episode: Episode, walk: list[int]) -> dict:
@@ -27,12 +28,7 @@ def episode_record(data: DataDir, episode: Episode, walk: list[int]) -> dict:
 
 def parse_results(raw: bytes, source: str) -> dict[str, list[str]]:
     """instr_id -> viewpoint ids of a results file; DataError naming the record and the bad value."""
-    try:
-        data = json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DataError(source, f"not valid JSON: {e}") from None
-    if not isinstance(data, list):
-        raise DataError(source, f"expected a JSON array of results, got {type(data).__name__}")
+    data = parse_json_array(raw, source, "results")
     out: dict[str, list[str]] = {}
     for i, rec in enumerate(data):
         where = f"record {i}"
