@@ -1,16 +1,15 @@
-"""The Ray side of the actors: the plain classes (RolloutWorker, RecurrentReplay, the greedy runner) in their
-own processes (DESIGN principle 2: the same classes as local mode, wrapped, not rewritten).
+"""The Ray side of the actors: the plain classes (RolloutWorker, RecurrentReplay) in their own processes (DESIGN principle 2: the same classes as local mode, wrapped, not rewritten).
 
 - :class:`RolloutActor`: one RolloutWorker. ``collect`` pulls the newest weights by reference only when
   the learner has published a version it does not hold, runs its B envs until enough episodes finished and
   returns one :class:`Fragment` (id-only records and their per-episode metrics).
 - :class:`ReplayServer`: the recurrent replay. It restores its newest snapshot when Ray restarts it and
   reports, against the driver's own count of what it added, what the restart lost.
-- :class:`EvaluatorActor`: greedy evaluation of one split (:func:`vlndist.eval.runner.evaluate_split`).
 
 Every actor reports an ``incarnation`` (a token drawn when its process starts), so the driver notices a
 restart even when no call of its own failed (an actor killed while idle and restarted by Ray).
-:func:`make_rollout_actor` and friends set the resources, restart policy and names.
+:func:`make_rollout_actor` and :func:`make_replay_server` set the resources, restart policy and names; the
+evaluator actor is :mod:`vlndist.eval.actor`'s.
 """
 
 from __future__ import annotations
@@ -27,7 +26,6 @@ import torch
 
 from vlndist.data.paths import cache_dir
 from vlndist.data.spec import DataSpec
-from vlndist.eval.runner import evaluate_split
 from vlndist.replay import RecurrentReplay
 
 from .rollout import RolloutWorker, WorkerSpec
@@ -77,7 +75,7 @@ class Fragment:
     meta: dict = field(default_factory=dict)
 
 
-def _worker_here(spec: WorkerSpec, threads: int, data: tuple | None) -> RolloutWorker:
+def build_worker(spec: WorkerSpec, threads: int, data: tuple | None) -> RolloutWorker:
     """The RolloutWorker of an actor process: its torch threads, and the data dir made present on this node
     (``data``: (the driver's data directory, the config's DataSpec); None: use the spec's as it is)."""
     torch.set_num_threads(threads)
@@ -90,7 +88,7 @@ class RolloutActor:
     """A :class:`RolloutWorker` in a Ray actor, built from its :class:`WorkerSpec`."""
 
     def __init__(self, spec: WorkerSpec, threads: int = 1, data: tuple | None = None):
-        self.worker = _worker_here(spec, threads, data)
+        self.worker = build_worker(spec, threads, data)
         self.index = spec.worker_id
         self.incarnation = uuid.uuid4().hex[:12]
         self.calls = 0
@@ -113,23 +111,6 @@ class RolloutActor:
         w = self.worker
         return {"worker": self.index, "incarnation": self.incarnation, "pid": os.getpid(), "version": w.version,
                 "episodes": w.episodes_done, "steps": w.steps_done, "calls": self.calls}
-
-
-class EvaluatorActor:
-    """Greedy evaluation of one split (:func:`evaluate_split`) with published weights."""
-
-    def __init__(self, spec: WorkerSpec, threads: int = 1, data: tuple | None = None):
-        self.worker = _worker_here(spec, threads, data)
-
-    def ready(self) -> bool:
-        """Answers once the actor is placed and built (the driver bounds how long it waits for that)."""
-        return True
-
-    def evaluate(self, version: int, weights: list, limit: int = 0) -> tuple[dict, dict]:
-        """(summary, instr_id -> trajectory) of the first ``limit`` instructions (0: all); ``weights`` is
-        ``[ObjectRef]`` of a state dict."""
-        self.worker.set_weights(ray.get(weights[0]), version)
-        return evaluate_split(self.worker, limit)
 
 
 class ReplayServer:
@@ -203,13 +184,6 @@ def make_rollout_actor(spec: WorkerSpec, *, cpus: float, threads: int, data: tup
                        name: str | None = None):
     cls = ray.remote(RolloutActor)
     return cls.options(num_cpus=cpus, max_restarts=-1, max_task_retries=0, name=name).remote(spec, threads, data)
-
-
-def make_evaluator_actor(spec: WorkerSpec, *, cpus: float, threads: int, data: tuple | None = None,
-                         name: str | None = None):
-    cls = ray.remote(EvaluatorActor)
-    # an evaluation is idempotent: Ray re-runs it on a restarted actor
-    return cls.options(num_cpus=cpus, max_restarts=-1, max_task_retries=2, name=name).remote(spec, threads, data)
 
 
 def make_replay_server(replay_options: dict, snapshot_dir: str | None, *, cpus: float = 0.0, name: str | None = None,

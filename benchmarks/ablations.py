@@ -1,6 +1,6 @@
 """The papers' ablations on the synthetic world, cached per (variant, seed), with tables built from the cache.
 
-    python benchmarks/ablations.py [--results DIR] [--only NAME ...] [--seeds N] [--quick] [--tables-only]
+    python -m benchmarks.ablations [--results DIR] [--only NAME ...] [--seeds N] [--quick] [--tables-only]
                                    [--list] [--eval-limit N] [--threads N]
 
 Tables (each variant is a base config plus ``--set`` overrides; within a table every variant has the same
@@ -47,8 +47,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+# self-contained (no benchmarks.harness): tests load this file by its path, where benchmarks/ is not importable
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 FORCED_KS = (0, 1, 2, 3)
 SPLITS = ("val_seen", "val_unseen")
@@ -268,8 +268,8 @@ def find_cached(results: Path, key: str, seed: int, prefer: str) -> dict | None:
 
 def run_variant(v: Variant, seed: int, results: Path, quick: bool, eval_limit: int = 0) -> dict:
     """Train one (variant, seed), evaluate it, cache and return its record."""
-    from learner.local import resolve_data, train
-    from vlndist.evaluate import PolicyEvaluator
+    from learner.local import train
+    from vlndist.eval.policy import PolicyEvaluator
 
     config = resolved_config(v, seed, quick)
     run = results / v.name / f"seed-{seed}-run"
@@ -282,10 +282,10 @@ def run_variant(v: Variant, seed: int, results: Path, quick: bool, eval_limit: i
            "base": config_overrides(v, seed, quick)[0], "overrides": config_overrides(v, seed, quick)[1],
            "config": config.to_dict(), "eval": summaries, "train_s": round(train_s, 1), "run": str(run)}
     if eval_limit:  # re-evaluate on the first N instructions only (the training's own evaluation is full)
-        ev = PolicyEvaluator(run / "policy", resolve_data(config))
+        ev = PolicyEvaluator(run / "policy", config.data_spec.resolve())
         rec["eval"] = {s: ev.run(s, eval_limit).summary for s in SPLITS}
     if v.curve:
-        ev = PolicyEvaluator(run / "policy", resolve_data(config))
+        ev = PolicyEvaluator(run / "policy", config.data_spec.resolve())
         rows = [ev.run("val_unseen", eval_limit, forced_errors=k) for k in FORCED_KS]
         rec["forced_errors"] = {"k": list(FORCED_KS), "sr": [r.summary["sr"] for r in rows],
                                 "tl": [r.summary["tl"] for r in rows]}

@@ -1,6 +1,7 @@
 """Env steps per second of BatchEnv (vectorised) beside a straightforward implementation of the same logic.
 
-    python benchmarks/env_throughput.py [--seconds 3] [--repeats 10] [--split val_seen] [--data DIR]
+    python -m benchmarks.env_throughput [--seconds 3] [--repeats 10] [--split val_seen] [--data DIR]
+    python -m benchmarks.env_throughput --quick     (the tiny synthetic world, B = 1 and 8, 0.4 s per measurement)
 
 Uniform random actions over each slot's valid actions (``int(u * num_candidates)``, from pre-drawn uniform
 numbers; turning them into actions happens outside the timed region: only the ``step`` calls are timed).
@@ -32,14 +33,18 @@ import os
 for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
     os.environ[_var] = "1"  # before numpy is imported: the env is numpy, one core
 
-import argparse  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from naive_env import NaiveEnv, NaiveScan  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+if __package__:
+    from . import harness  # noqa: E402
+    from .naive_env import NaiveEnv, NaiveScan  # noqa: E402
+else:  # python benchmarks/env_throughput.py: this folder, not the repository root, is on sys.path
+    import harness  # noqa: E402
+    from naive_env import NaiveEnv, NaiveScan  # noqa: E402
 from vlndist.data import DataDir  # noqa: E402
 from vlndist.env.batch import BatchEnv  # noqa: E402
 from vlndist.env.config import EnvConfig  # noqa: E402
@@ -194,10 +199,10 @@ def fmt_rate(x: float) -> str:
     return f"{x:,.0f}"
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     from vlndist.data.paths import r2r_dir
 
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = harness.parser(__doc__)
     p.add_argument("--seconds", type=float, default=3.0, help="seconds per measurement (split into --repeats runs)")
     p.add_argument("--repeats", type=int, default=10, help="runs per measurement, alternating the implementations")
     p.add_argument("--split", default="val_seen")
@@ -205,10 +210,11 @@ def main() -> None:
     p.add_argument("--batch-sizes", default="1,64")
     p.add_argument("--lockstep-steps", type=int, default=300, help="lockstep check length at B = 64 (0: skip)")
     p.add_argument("--cpu", type=int, default=None, help="pin the process to this CPU core")
-    args = p.parse_args()
+    args = harness.parse(p, argv, quick={"seconds": 0.4, "repeats": 2, "batch_sizes": "1,8", "lockstep_steps": 20})
     if args.cpu is not None:
         os.sched_setaffinity(0, {args.cpu})
-    data_path = args.data or r2r_dir()
+    # --quick: the tiny synthetic world unless --data names one
+    data_path = args.data or (harness.world(quick=True) if args.quick else r2r_dir())
     if data_path is None:
         sys.exit("no data directory: pass --data or set VLNDIST_R2R_DIR")
     batch_sizes = [int(b) for b in args.batch_sizes.split(",")]
@@ -312,7 +318,8 @@ def main() -> None:
         print(f"- panoramic >= 300,000 steps/s: {fmt_rate(pan[3])} -> {verdict(pan[3] >= 3e5)}")
         print(f"- panoramic >= 3x straightforward: {pan[3] / pan[4]:.2f}x -> {verdict(pan[3] >= 3 * pan[4])}")
         print(f"- tree >= 50,000 steps/s: {fmt_rate(tree[3])} -> {verdict(tree[3] >= 5e4)}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

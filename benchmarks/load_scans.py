@@ -1,6 +1,7 @@
 """Load time of every scan of a data directory with all-pairs distances: first (empty cache) and cached.
 
-    python benchmarks/load_scans.py [--data DIR]      (default: VLNDIST_R2R_DIR or ../shared/data/r2r)
+    python -m benchmarks.load_scans [--data DIR] [--repeats 3]   (default: VLNDIST_R2R_DIR or ../shared/data/r2r)
+    python -m benchmarks.load_scans --quick                      (the tiny synthetic world, once)
 
 Each figure is measured in a fresh Python process (so nothing is reused in memory), with an empty cache
 directory for the first load and the cache it left for the second.
@@ -8,11 +9,15 @@ directory for the first load and the cache it left for the second.
 
 from __future__ import annotations
 
-import argparse
 import os
 import subprocess
 import sys
 import tempfile
+
+if __package__:
+    from . import harness
+else:  # python benchmarks/load_scans.py: this folder, not the repository root, is on sys.path
+    import harness
 
 CHILD = """
 import sys, time
@@ -25,14 +30,14 @@ print(f"{dt:.4f} {len(scans)} {sum(s.num_viewpoints for s in scans.values())}")
 """
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     from vlndist.data.paths import r2r_dir
 
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = harness.parser(__doc__)
     p.add_argument("--data", default=None)
     p.add_argument("--repeats", type=int, default=3)
-    args = p.parse_args()
-    data = args.data or r2r_dir()
+    args = harness.parse(p, argv, quick={"repeats": 1})
+    data = args.data or (harness.world(quick=True) if args.quick else r2r_dir())
     if data is None:
         sys.exit("no data directory: pass --data or set VLNDIST_R2R_DIR")
     first, cached = [], []
@@ -45,11 +50,13 @@ def main() -> None:
                 bucket.append(float(out[0]))
                 n, v = out[1], out[2]
     print(f"{n} scans, {v} viewpoints from {data}")
-    print("| load | min (s) | median (s) | max (s) |\n|---|---|---|---|")
+    rows = []
     for name, xs in (("first (empty cache)", first), ("cached", cached)):
         xs = sorted(xs)
-        print(f"| {name} | {xs[0]:.3f} | {xs[len(xs) // 2]:.3f} | {xs[-1]:.3f} |")
+        rows.append([name, f"{xs[0]:.3f}", f"{xs[len(xs) // 2]:.3f}", f"{xs[-1]:.3f}"])
+    harness.print_table(["load", "min (s)", "median (s)", "max (s)"], rows)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

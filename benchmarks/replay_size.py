@@ -1,11 +1,12 @@
 """Bytes per stored decision and the memory of a one-million-step replay (vlndist.replay).
 
-    python benchmarks/replay_size.py [--steps 1000000] [--data DIR] [--split train] [--space tree]
+    python -m benchmarks.replay_size [--steps 1000000] [--data DIR] [--split train] [--space tree]
+    python -m benchmarks.replay_size --quick      (20,000 steps of 200 episodes on the tiny synthetic world)
 
 Episodes: rollouts of a stand-in behaviour policy (the teacher's action with probability 0.8, else a random
 move; no STOP before decision 6 while a move is valid; ``max_steps`` 15: T mostly 6-15, mean ~10) in
-BatchEnv on the synthetic world (generated into a temp directory unless ``--data`` names an R2R-layout
-directory), recorded as :class:`EpisodeRecord` ids. The replay is filled with them cycled (each copy gets a
+BatchEnv on the default synthetic world (cached under ``VLNDIST_CACHE``) unless ``--data`` names an R2R-layout
+directory, recorded as :class:`EpisodeRecord` ids. The replay is filled with them cycled (each copy gets a
 fresh priority and policy version) to ``--steps`` decisions.
 
 Printed (markdown):
@@ -21,23 +22,24 @@ Printed (markdown):
 
 from __future__ import annotations
 
-import argparse
 import gc
 import os
 import sys
-import tempfile
 import time
 import tracemalloc
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from vlndist.data import DataDir
+from vlndist.env.batch import BatchEnv
+from vlndist.env.config import EnvConfig
+from vlndist.replay import EpisodeRecord, RecurrentReplay, record_rollouts
 
-from vlndist.data import DataDir  # noqa: E402
-from vlndist.env.batch import BatchEnv  # noqa: E402
-from vlndist.env.config import EnvConfig  # noqa: E402
-from vlndist.replay import EpisodeRecord, RecurrentReplay, record_rollouts  # noqa: E402
+if __package__:
+    from . import harness
+else:  # python benchmarks/replay_size.py: this folder, not the repository root, is on sys.path
+    import harness
 
 
 def rss_bytes() -> int:
@@ -60,23 +62,17 @@ def fill(replay: RecurrentReplay, source: list[EpisodeRecord], steps: int, seed:
     return (time.perf_counter() - t0) / max(k, 1)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def main(argv: list[str] | None = None) -> int:
+    ap = harness.parser(__doc__)
     ap.add_argument("--steps", type=int, default=1_000_000)
     ap.add_argument("--data", type=Path, default=None, help="R2R-layout data dir (default: a synthetic world)")
     ap.add_argument("--split", default="train")
     ap.add_argument("--space", default="tree", choices=["tree", "panoramic"])
     ap.add_argument("--episodes", type=int, default=3000, help="distinct rollouts recorded")
     ap.add_argument("--teacher-prob", type=float, default=0.8)
-    args = ap.parse_args()
-
-    tmp = None
+    args = harness.parse(ap, argv, quick={"steps": 20_000, "episodes": 200})
     if args.data is None:
-        from vlndist.data.synth import generate_world
-
-        tmp = tempfile.TemporaryDirectory()
-        args.data = Path(tmp.name) / "world"
-        generate_world(args.data, seed=0)
+        args.data = harness.world(quick=args.quick)
     env = BatchEnv(DataDir(args.data), args.split, 64, EnvConfig(action_space=args.space, max_steps=15))
     source = record_rollouts(env, args.episodes, np.random.default_rng(0), teacher_prob=args.teacher_prob,
                              min_steps=6)
@@ -119,10 +115,11 @@ def main() -> None:
     msg = np.mean([len(r.to_msgpack()) for r in source[:500]]) / T[:500].mean()
 
     # R2D2's stored state: an LSTM's h and c of 256 each, every 8 decisions, on a 20k-step replay
-    small = RecurrentReplay(capacity_steps=20_000)
+    cap = min(20_000, args.steps)
+    small = RecurrentReplay(capacity_steps=cap)
     srng = np.random.default_rng(1)
     for r in source:
-        if small.size.steps + r.steps > 20_000:
+        if small.size.steps + r.steps > cap:
             break
         k = -(-r.steps // 8)
         small.add(EpisodeRecord(**{**{f: getattr(r, f) for f in r.__dataclass_fields__},
@@ -157,9 +154,8 @@ def main() -> None:
     print(f"| {'quantity':<{w}} | value |\n|{'-' * (w + 2)}|-------|")
     for a, b in rows:
         print(f"| {a:<{w}} | {b} |")
-    if tmp is not None:
-        tmp.cleanup()
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

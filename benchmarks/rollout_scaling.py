@@ -1,12 +1,12 @@
 """Collection throughput of rollout workers: local mode, Ray with 1 and 2 workers, the learner beside them,
 and RLlib PPO as the peer (issue 6, "Must show").
 
-    python benchmarks/rollout_scaling.py [--rounds 3] [--fragments 25] [--warmup 2] [--learner-seconds 15]
-                                         [--rllib auto|yes|no] [--rllib-steps 1000]
+    python -m benchmarks.rollout_scaling [--rounds 3] [--fragments 25] [--warmup 2] [--learner-seconds 15]
+                                         [--rllib auto|yes|no] [--rllib-steps 1000] [--quick]
 
 Part 1, the Tree-Transformer acting (the size of ``configs/quickstart.yaml``: hidden 64, 4 heads, 1 language
-and 2 cross layers, ffn 128, objects features D = 128, tree action space, k = 5, 15 decisions), on the
-default synthetic world (``resolve_data(load_config('configs/smoke.yaml'))``, split ``train``), B = 32 envs
+and 2 cross layers, ffn 128, objects features D = 128, tree action space, k = 5, 15 decisions; set up by
+``learner.setup.prepare_run`` as a training is), on the default synthetic world (split ``train``), B = 32 envs
 per worker, ``mode="sample"``, one torch thread per worker, the learner idle (weights published once):
 
 - local: one :class:`RolloutWorker` in this process (torch threads 1), ``run(F)`` called back to back;
@@ -20,12 +20,12 @@ per worker, ``mode="sample"``, one torch thread per worker, the learner idle (we
   time, as other processes on a shared machine slow some rounds down.
 
 One env step is one decision of one env slot (a batch step of B envs counts B). Then the learner:
-``learner.Learner`` doing REINFORCE updates (32 episodes, the ``sample`` mode's algorithm) in the driver
-with 1 torch thread, (a) alone and (b) while 2 actors collect; in (b) each update publishes its weights
-with one ``ray.put`` and every new fragment request carries the newest version (the workers fetch new
-weights by reference, as in ``learner/distributed.py``); between updates each worker's queue of
-``collect`` calls is topped up so the workers never wait for the learner, and the learner trains on the
-newest 32 episodes it holds without waiting for fresh ones, so (b) gives its rate under the workers' CPU
+``learner.Learner`` doing REINFORCE updates (32 episodes, the ``sample`` mode's algorithm; no weight
+average) in the driver with 1 torch thread, (a) alone and (b) while 2 actors collect; in (b) each update
+publishes its weights with one ``ray.put`` and every new fragment request carries the newest version (the
+workers fetch new weights by reference, as in ``learner/distributed.py``); between updates each worker's
+queue of ``collect`` calls is topped up so the workers never wait for the learner, and the learner trains on
+the newest 32 episodes it holds without waiting for fresh ones, so (b) gives its rate under the workers' CPU
 contention.
 
 Part 2, the peer (``--rllib``; ``auto``: when ``ray.rllib`` imports, else a skip message). RLlib is not a
@@ -38,12 +38,16 @@ runner (the default), 1 and 2 env runners (1 CPU each). What is timed is the sam
 ``PPO.training_step``: ``synchronous_parallel_sample(worker_set=algo.env_runner_group, max_env_steps=S)``
 after one untimed round. Against it: vlndist rollout workers (the same actor class, B = 32, F = 16) driving
 a two-layer MLP of the same size ([256, 256] tanh, logits and value heads) over the same arrays (the
-panorama, the candidate features and angles, the instruction ids, tree parents and depths, the mask),
-features gathered by id in the worker from the same ``objects`` store (D = 256).
+panorama, the candidate features and angles, the instruction ids, tree parents and depths, the mask; padded
+to the env's widths, as the Gymnasium observation is), features gathered by id in the worker from the same
+``objects`` store (D = 256).
 
 Also printed, to split the gap: vlndist with B = 1 (no batching) and with fragments of 1 episode (many
 small messages), the Gymnasium env alone with and without ``features=`` (building arrays per step), and
 the bytes per env step that each system sends back to the driver.
+
+``--quick``: the tiny synthetic world, B = 4, fragments of 2 episodes, a few fragments per measurement, one
+round, a second of learner, RLlib left out (its build alone takes longer than the whole quick run).
 """
 
 from __future__ import annotations
@@ -54,11 +58,11 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUME
     os.environ.setdefault(_var, "1")  # before numpy / torch: one thread per process
 os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 
-import argparse  # noqa: E402
 import math  # noqa: E402
 import statistics  # noqa: E402
 import pickle  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -67,22 +71,16 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
 from actors.remote import RolloutActor, make_rollout_actor  # noqa: E402
-from actors.rollout import RolloutWorker  # noqa: E402
-from learner.config import load_config  # noqa: E402
-from learner.distributed import _worker_spec  # noqa: E402
+from actors.rollout import RolloutWorker, WorkerSpec  # noqa: E402
 from learner.learner import Learner  # noqa: E402
-from learner.local import object_feature_options, resolve_data  # noqa: E402
-from vlndist.algos import REINFORCEConfig  # noqa: E402
-from vlndist.data import DataDir  # noqa: E402
-from vlndist.data.features import FeatureStore  # noqa: E402
-from vlndist.data.tokenizer import Vocabulary  # noqa: E402
-from vlndist.env.config import EnvConfig  # noqa: E402
 from vlndist.models import Language, Policy, StepOutput, build_policy  # noqa: E402
 from vlndist.models.core import masked_logits  # noqa: E402
+
+if __package__:
+    from . import harness  # noqa: E402
+else:  # python benchmarks/rollout_scaling.py: this folder, not the repository root, is on sys.path
+    import harness  # noqa: E402
 
 SPLIT = "train"
 ENV_OPTIONS = {"action_space": "tree", "tree_k": 5, "reward": "tree_ndtw", "max_steps": 15}
@@ -102,7 +100,11 @@ class MLPPolicy(Policy):
     """RLlib's default model, as a vlndist Policy: [256, 256] tanh over the flattened arrays of one
     observation (the panorama, each candidate's feature and tiled angles, the mask, the instruction ids,
     tree parents / depths, pointer, pose), linear logits (masked) and value heads. Stateless; the
-    "language" is the instruction ids themselves (kept by the worker's per-slot cache)."""
+    "language" is the instruction ids themselves (kept by the worker's per-slot cache).
+
+    The InputBuilder cuts the candidate and tree-node axes to the widest row of each batch; an MLP's input
+    layer has fixed widths, so :meth:`act` pads them back to ``candidates`` and ``nodes`` (what the
+    Gymnasium env's fixed-size observation holds) and returns logits as wide as the inputs' candidates."""
 
     name = "bench_mlp"
 
@@ -120,15 +122,27 @@ class MLPPolicy(Policy):
         mask = torch.arange(L)[None, :] < lengths[:, None]
         return Language(tokens=torch.zeros(n, L, 1), mask=mask, summary=ids)
 
-    def act(self, language: Language, state, x) -> StepOutput:
-        B = x.pointer.shape[0]
-        flat = torch.cat([x.pano.reshape(B, -1), x.cand_feat.reshape(B, -1),
-                          x.cand_angle.repeat(1, 1, ANGLE_TILE).reshape(B, -1), x.cand_mask.float(),
-                          language.summary, x.pose, x.tree_parent.float(), x.tree_depth.float(),
+    def act(self, language: Language, state, x, only_logits: bool = False) -> StepOutput:
+        c = self.config
+        B, C = x.cand_mask.shape
+        if C > c.candidates or x.tree_parent.shape[1] > c.nodes:
+            raise ValueError(f"bench_mlp: inputs of {C} candidates / {x.tree_parent.shape[1]} tree nodes, the MLP "
+                             f"takes at most {c.candidates} / {c.nodes}")
+
+        def wide(t, n):  # the axis after the batch padded with zeros to n
+            return nn.functional.pad(t, (0, 0) * (t.dim() - 2) + (0, n - t.shape[1]))
+
+        flat = torch.cat([x.pano.reshape(B, -1), wide(x.cand_feat, c.candidates).reshape(B, -1),
+                          wide(x.cand_angle, c.candidates).repeat(1, 1, ANGLE_TILE).reshape(B, -1),
+                          wide(x.cand_mask.float(), c.candidates), language.summary, x.pose,
+                          wide(x.tree_parent.float(), c.nodes), wide(x.tree_depth.float(), c.nodes),
                           x.pointer.float()[:, None]], dim=1)
         h = self.trunk(flat)
-        zeros = torch.zeros(B, self.config.candidates)
-        return StepOutput(masked_logits(self.logits(h), x.cand_mask), self.value(h).squeeze(-1), zeros, zeros, None, {})
+        logits = masked_logits(self.logits(h)[:, :C], x.cand_mask)
+        if only_logits:
+            return StepOutput(logits, None, None, None, None, {})
+        zeros = torch.zeros(B, C)
+        return StepOutput(logits, self.value(h).squeeze(-1), zeros, zeros, None, {})
 
 
 def register_mlp() -> None:
@@ -140,17 +154,13 @@ def register_mlp() -> None:
 class MLPRolloutActor(RolloutActor):
     """The project's rollout actor, with the benchmark's MLP registered in its process first."""
 
-    def __init__(self, spec: dict, threads: int = 1, data: tuple = ("", "synthetic", 0)):
+    def __init__(self, spec: WorkerSpec, threads: int = 1, data: tuple | None = None):
         register_mlp()
         super().__init__(spec, threads, data)
 
 
 # --- measuring --------------------------------------------------------------------------------------------
-def loadavg() -> str:
-    try:
-        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
-    except OSError:
-        return "n/a"
+loadavg = harness.loadavg
 
 
 def fmt(x: float) -> str:
@@ -328,8 +338,12 @@ def rllib_rate(ray, data_dir: Path, runners: int, steps: int, features: str | No
         algo.stop()
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+QUICK = {"fragments": 2, "rounds": 1, "warmup": 1, "fragment_episodes": 2, "envs": 4, "learner_seconds": 1.0,
+         "mlp_fragments": 2, "single_fragments": 3, "gym_seconds": 0.2, "rllib": "no"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = harness.parser(__doc__)
     p.add_argument("--fragments", type=int, default=25, help="timed fragments per worker (Tree-Transformer)")
     p.add_argument("--rounds", type=int, default=3, help="rounds of local / Ray 1 / Ray 2 (Tree-Transformer)")
     p.add_argument("--warmup", type=int, default=2, help="untimed fragments per worker first")
@@ -337,58 +351,56 @@ def main() -> None:
     p.add_argument("--envs", type=int, default=32, help="B: envs per worker")
     p.add_argument("--learner-seconds", type=float, default=15.0)
     p.add_argument("--mlp-fragments", type=int, default=40, help="timed fragments per worker (MLP, part 2)")
+    p.add_argument("--single-fragments", type=int, default=150, help="timed fragments of 1 episode (MLP, part 2)")
+    p.add_argument("--gym-seconds", type=float, default=2.0, help="seconds per Gymnasium env measurement")
     p.add_argument("--rllib", choices=("auto", "yes", "no"), default="auto")
     p.add_argument("--rllib-steps", type=int, default=1000, help="env steps per timed RLlib sampling round")
     p.add_argument("--skip-part1", action="store_true")
     p.add_argument("--skip-part2", action="store_true")
-    args = p.parse_args()
+    args = harness.parse(p, argv, quick=QUICK)
     F, B = args.fragment_episodes, args.envs
 
     torch.set_num_threads(1)
-    qs = load_config(ROOT / "configs" / "quickstart.yaml")
-    data_dir = resolve_data(load_config(ROOT / "configs" / "smoke.yaml"))
-    data = DataDir(data_dir)
-    vocab = Vocabulary.build(e.instruction for e in data.episodes(SPLIT))
-    env_config = EnvConfig(**ENV_OPTIONS).replace(shuffle=True)
-    feature_options = object_feature_options(qs, data)
-    features = FeatureStore.open(data_dir, "objects", **feature_options)
-    data_args = (str(data_dir), "synthetic", 0)
-    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    print(f"data: {data_dir} (split {SPLIT}: {len(data.episodes(SPLIT))} episodes); {os.cpu_count()} cores, "
-          f"{usable} usable; torch {torch.__version__}, 1 intra-op thread per process")
-    print(f"B = {B} envs per worker, F = {F} finished episodes per fragment, mode=sample; "
-          f"env {ENV_OPTIONS}; load average at the start {loadavg()}", flush=True)
-
-    import ray
-
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    try:
-        results = {}
-        if not args.skip_part1:
-            results.update(part1(ray, args, qs, data, data_dir, vocab, env_config, feature_options, features, data_args))
-        if not args.skip_part2:
-            part2(ray, args, data, data_dir, vocab, env_config, data_args, results)
-    finally:
-        ray.shutdown()
-        print(f"\nload average at the end {loadavg()} (other processes on the machine show here)")
+    # the quickstart's model on the default synthetic world (the tiny one with --quick), the env of ENV_OPTIONS;
+    # the learner without the quickstart's weight average, as this benchmark measured it from the start
+    world = ["batch_episodes=8"] if args.quick else ["synthetic={}"]
+    qs = harness.config("quickstart.yaml", world + [f"env={ENV_OPTIONS}", "torch_threads=1", "weight_average=0"],
+                        quick=args.quick)
+    with tempfile.TemporaryDirectory(prefix="vlndist-rollout-scaling-") as tmp:
+        setup = harness.setup(qs, Path(tmp) / "run")
+        torch.set_num_threads(1)
+        data, data_dir = setup.data, setup.data_dir
+        print(f"data: {data_dir} (split {SPLIT}: {len(data.episodes(SPLIT))} episodes); {os.cpu_count()} cores, "
+              f"{harness.usable_cores()} usable; torch {torch.__version__}, 1 intra-op thread per process")
+        print(f"B = {B} envs per worker, F = {F} finished episodes per fragment, mode=sample; "
+              f"env {ENV_OPTIONS}; load average at the start {loadavg()}", flush=True)
+        with harness.ray_session(num_cpus=2) as ray:
+            try:
+                if not args.skip_part1:
+                    part1(ray, args, qs, setup)
+                if not args.skip_part2:
+                    part2(ray, args, qs, setup)
+            finally:
+                print(f"\nload average at the end {loadavg()} (other processes on the machine show here)")
+    return 0
 
 
-def part1(ray, args, qs, data, data_dir, vocab, env_config, feature_options, features, data_args) -> dict:
+def part1(ray, args, qs, setup) -> dict:
     F, B = args.fragment_episodes, args.envs
-    torch.manual_seed(0)
-    policy = build_policy(qs.model, qs.model_config, len(vocab), features.dim)
-    weights = {k: v.detach().clone() for k, v in policy.state_dict().items()}
-    params = sum(p.numel() for p in policy.parameters())
-    print(f"\n# Part 1: Tree-Transformer {qs.model_config} ({params:,} parameters), objects D = {features.dim}",
+    learner = setup.learner
+    weights = learner.weights()
+    params = sum(p.numel() for p in setup.policy.parameters())
+    print(f"\n# Part 1: Tree-Transformer {qs.model_config} ({params:,} parameters), objects D = {setup.features.dim}",
           flush=True)
 
-    def spec(i):
-        return _worker_spec(qs, data_dir, vocab, feature_options, SPLIT, B, env_config, qs.seed + i, i)
+    def spec(i):  # the training's worker spec (shuffled train split), B envs, worker i's seed
+        return setup.worker_spec.replace(split=SPLIT, batch_size=B, seed=qs.seed + i, worker_id=i)
 
-    worker = RolloutWorker(**spec(0))
+    worker = RolloutWorker(spec(0))
     worker.set_weights(weights, 0)
     ref = ray.put(weights)
-    two = [make_rollout_actor(spec(i), cpus=1, threads=1, data=data_args) for i in range(2)]
+    data = (str(setup.data_dir), qs.data_spec)  # as the distributed driver passes it
+    two = [make_rollout_actor(spec(i), cpus=1, threads=1, data=data) for i in range(2)]
     # rounds alternate local, Ray 1 worker (the first actor), Ray 2 workers: the ratios pair runs adjacent in
     # time (other processes on a shared machine slow some runs down)
     runs = {"local": [], 1: [], 2: []}
@@ -403,12 +415,7 @@ def part1(ray, args, qs, data, data_dir, vocab, env_config, feature_options, fea
     records = [e.record for e in worker.run(2 * qs.batch_episodes, "sample")]
     del worker
 
-    # the learner: alone, then while the 2 actors collect
-    torch.manual_seed(0)
-    lpolicy = build_policy(qs.model, qs.model_config, len(vocab), features.dim)
-    lpolicy.load_state_dict(weights)
-    learner = Learner(lpolicy, data, SPLIT, env_config, vocab, features, qs.batch_episodes, lr=qs.lr,
-                      grad_clip=qs.grad_clip, reinforce=REINFORCEConfig(gamma=qs.gamma, ent_coef=qs.entropy))
+    # the learner (the run's, from prepare_run): alone, then while the 2 actors collect
     alone = learner_alone(learner, records, args.learner_seconds / 2, qs.batch_episodes)
     print(f"  learner alone: {alone:.2f} updates/s", flush=True)
     busy = learner_phase(ray, two, learner, records, args.learner_seconds, F, qs.batch_episodes)
@@ -450,49 +457,51 @@ def part1(ray, args, qs, data, data_dir, vocab, env_config, feature_options, fea
     return {"runs": runs, "learner": (alone, busy)}
 
 
-def part2(ray, args, data, data_dir, vocab, env_config, data_args, results) -> None:
+def part2(ray, args, qs, setup) -> None:
     F, B = args.fragment_episodes, args.envs
+    data_dir, vocab, env_config = setup.data_dir, setup.vocab, setup.worker_spec.env_config
     print(f"\n# Part 2: RLlib PPO (default model) vs vlndist workers driving a [256, 256] MLP, objects D = 256",
           flush=True)
     register_mlp()
     C = env_config.candidates
     mcfg = {"candidates": C, "nodes": 2 + env_config.max_steps, "words": vocab.max_length}
+    torch.manual_seed(0)
     probe = build_policy("bench_mlp", mcfg, len(vocab), 256)
     mlp_params = sum(p.numel() for p in probe.parameters())
     print(f"  vlndist MLP: {probe.inputs:,} inputs, {mlp_params:,} parameters", flush=True)
 
-    def spec(i, batch):
-        return dict(data_dir=str(data_dir), split=SPLIT, batch_size=batch, env_config=env_config, model="bench_mlp",
-                    model_config=mcfg, vocab=vocab, feature_options={}, seed=i, worker_id=i)
+    def spec(i, batch):  # the objects store at its default size (D = 256), as the Gymnasium env reads it
+        return WorkerSpec(str(data_dir), SPLIT, batch, env_config, "bench_mlp", mcfg, vocab, {}, seed=i, worker_id=i)
 
-    torch.manual_seed(0)
     ref = ray.put({k: v.detach().clone() for k, v in probe.state_dict().items()})
     cls = ray.remote(MLPRolloutActor)
     vl: dict = {"1": [], "2": []}
     kept: list = []
-    pair = [cls.options(num_cpus=1).remote(spec(i, B), 1, data_args) for i in range(2)]
+    pair = [cls.options(num_cpus=1).remote(spec(i, B), 1) for i in range(2)]
     for k in range(args.rounds):
         vl["1"].append(ray_rate(ray, pair[:1], args.warmup, args.mlp_fragments, F, 0, ref, keep=kept if k == 0 else None))
         vl["2"].append(ray_rate(ray, pair, args.warmup, args.mlp_fragments, F, 0, ref))
         print(f"  round {k + 1}: vlndist MLP, 1 worker {fmt(vl['1'][-1]['rate'])}, 2 workers {fmt(vl['2'][-1]['rate'])} "
               f"env steps/s", flush=True)
-    vl["1, F = 1"] = [ray_rate(ray, pair[:1], args.warmup, 150, 1, 0, ref)]
+    vl["1, F = 1"] = [ray_rate(ray, pair[:1], args.warmup, args.single_fragments, 1, 0, ref)]
     for a in pair:
         ray.kill(a)
-    single = [cls.options(num_cpus=1).remote(spec(0, 1), 1, data_args)]
+    single = [cls.options(num_cpus=1).remote(spec(0, 1), 1)]
     vl["1, B = 1"] = [ray_rate(ray, single, args.warmup, max(3, args.mlp_fragments // 8), F, 0, ref)]
     ray.kill(single[0])
     vl = {k: statistics.median(r["rate"] for r in v) for k, v in vl.items()}
     print(f"  vlndist MLP, 1 worker, F = 1: {fmt(vl['1, F = 1'])}; B = 1: {fmt(vl['1, B = 1'])} env steps/s", flush=True)
     vl_bytes = fragment_bytes(kept)
 
-    gym_arrays = gym_step_rate(data_dir, "objects", 2.0)
-    gym_ids = gym_step_rate(data_dir, None, 2.0)
+    gym_arrays = gym_step_rate(data_dir, "objects", args.gym_seconds)
+    gym_ids = gym_step_rate(data_dir, None, args.gym_seconds)
     print(f"  Gymnasium env in-process: {fmt(gym_arrays)} steps/s with features='objects', {fmt(gym_ids)} without",
           flush=True)
 
     want = args.rllib
     rl = {}
+    if args.quick and want == "no":
+        print("\nRLlib part SKIPPED in --quick (building PPO alone takes longer than the whole quick run)")
     if want != "no":
         try:
             import ray.rllib  # noqa: F401
@@ -548,4 +557,4 @@ def part2(ray, args, data, data_dir, vocab, env_config, data_args, results) -> N
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,8 +1,8 @@
 """Closed-loop HTTP load on the policy server's ``POST /v1/act`` (issue 7): latency and throughput of the
 uvicorn server and of Ray Serve, each with dynamic batching on and off, at several concurrencies.
 
-    python benchmarks/serve_load.py [--requests 1500] [--duration 10] [--concurrency 1 8 32]
-                                    [--only uvicorn|ray] [--checkpoint RUN] [--json]
+    python -m benchmarks.serve_load [--requests 1500] [--duration 10] [--concurrency 1 8 32]
+                                    [--only uvicorn|ray] [--checkpoint RUN] [--json] [--quick]
 
 The policy is the quickstart's size (Tree-Transformer, hidden 64, 4 heads, 1 language + 2 cross layers,
 ffn 128, feature_dim 128), built untrained and saved as a run directory on the default synthetic world
@@ -26,6 +26,9 @@ B = 1, 8, 32) is printed (``--no-split`` skips it).
 
 Every process started here is stopped at the end, on errors and on Ctrl-C (Ray's own processes included:
 the server subprocesses get their own process group, which is killed after a graceful shutdown).
+
+``--quick``: the policy on the tiny synthetic world, concurrency 1 and 4, 30 requests or a second per level,
+uvicorn with batching on and off, Ray Serve (a local Ray of 2 CPUs) with batching on.
 """
 
 from __future__ import annotations
@@ -44,8 +47,12 @@ import threading
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if __package__:
+    from . import harness
+else:  # python benchmarks/serve_load.py: this folder, not the repository root, is on sys.path
+    import harness
+
+ROOT = harness.ROOT
 
 QUICKSTART_MODEL = {"hidden": 64, "heads": 4, "language_layers": 1, "cross_layers": 2, "ffn": 128}
 FEATURE_DIM = 128
@@ -56,23 +63,23 @@ TARGET_SPEEDUP = 2.0
 
 
 # --- the policy under test -------------------------------------------------------------------------------
-def make_run(out: Path) -> Path:
-    """An untrained quickstart-size Tree-Transformer saved as a run directory on the default synthetic world."""
+def make_run(out: Path, quick: bool = False) -> Path:
+    """An untrained quickstart-size Tree-Transformer saved as a run directory on the default synthetic world
+    (``quick``: on the tiny one)."""
     import torch
     import yaml
 
     from learner.config import TrainConfig
-    from learner.local import object_feature_options, resolve_data
     from vlndist.data import DataDir
     from vlndist.data.tokenizer import Vocabulary
     from vlndist.models import build_policy
 
     config = TrainConfig(model="tree_transformer", model_config=dict(QUICKSTART_MODEL), feature_dim=FEATURE_DIM,
-                         env=dict(ENV))
-    world = resolve_data(config)
+                         env=dict(ENV), synthetic=dict(harness.QUICK_WORLD) if quick else {})
+    world = config.data_spec.resolve()
     data = DataDir(world)
     vocab = Vocabulary.build(e.instruction for e in data.episodes(config.train_split))
-    feature_options = object_feature_options(config, data)
+    feature_options = config.feature_spec.options(data, config.train_split)
     torch.manual_seed(0)
     policy = build_policy(config.model, config.model_config, len(vocab), FEATURE_DIM)
     out.mkdir(parents=True, exist_ok=True)
@@ -103,17 +110,15 @@ def cost_split(run: Path, threads: int | None, steps: int = 3) -> dict:
     the forward, on the event loop), and the policy forward per decision at B = 1, 8, 32."""
     import numpy as np
     import torch
-    import yaml
 
-    from vlndist.data import DataDir
-    from vlndist.serve.engine import Decision, Engine
+    from vlndist.serve.engine import Decision
+    from vlndist.serve.loading import load_engine
 
     if threads:
         torch.set_num_threads(threads)
-    world = Path((yaml.safe_load((run / "config.yaml").read_text()) or {})["data"])
-    eng = Engine.load(run / "policy", world)
+    eng = load_engine(checkpoint=str(run))  # what `vlndist serve --checkpoint RUN` serves
     cfg = eng.env_config(None, None)
-    eps = DataDir(world).episodes("val_seen")[:32]
+    eps = eng.data.episodes("val_seen")[:32]
 
     def best(fn, n=5, reps=20):
         times = []
@@ -270,9 +275,9 @@ def start_uvicorn(run: Path, batch: int, wait_ms: float, threads: int | None, lo
     return ServerProcess(label, cmd, port, server_env(), log_dir, startup_s=120)
 
 
-def start_ray(run: Path, batch: int, threads: int | None, log_dir: Path) -> ServerProcess:
+def start_ray(run: Path, batch: int, threads: int | None, log_dir: Path, num_cpus: int | None = None) -> ServerProcess:
     port = free_port()
-    spec = {"checkpoint": str(run), "max_batch_size": batch, "port": port}
+    spec = {"checkpoint": str(run), "max_batch_size": batch, "port": port, "num_cpus": num_cpus}
     if threads:
         spec["torch_threads"] = threads
     cmd = [sys.executable, str(Path(__file__).resolve()), "--_ray-server", json.dumps(spec)]
@@ -298,8 +303,8 @@ def ray_server_main(spec: dict) -> int:
     from ray import serve
 
     build_app = getattr(importlib.import_module(module), attr)
-    ray.init(num_cpus=os.cpu_count() or 2, include_dashboard=False, log_to_driver=False,
-             object_store_memory=256 * 1024 * 1024)
+    ray.init(num_cpus=int(spec.get("num_cpus") or os.cpu_count() or 2), include_dashboard=False,
+             log_to_driver=False, object_store_memory=256 * 1024 * 1024)
     try:
         serve.start(http_options={"host": cfg["http_options"].get("host", "127.0.0.1"), "port": int(spec["port"])})
         serve.run(build_app(args), name=app_spec["name"], route_prefix=app_spec.get("route_prefix", "/"))
@@ -447,15 +452,14 @@ def scrape_batches(port: int):
 
 # --- the report ------------------------------------------------------------------------------------------
 def table(rows: list[dict]) -> str:
-    head = "| server | batching | concurrency | requests | p50 (ms) | p99 (ms) | requests/s | mean batch | errors |"
-    out = [head, "|---|---|---|---|---|---|---|---|---|"]
+    cells = []
     for r in rows:
         batch = f"on (max {r['max_batch_size']})" if r["max_batch_size"] > 1 else "off (max 1)"
         mb = "-" if r["mean_batch"] is None else f"{r['mean_batch']:.2f}"
-        errs = sum(r["errors"].values())
-        out.append(f"| {r['server']} | {batch} | {r['concurrency']} | {r['requests']} | {r['p50_ms']:.1f} | "
-                   f"{r['p99_ms']:.1f} | {r['rps']:,.0f} | {mb} | {errs} |")
-    return "\n".join(out)
+        cells.append([r["server"], batch, r["concurrency"], r["requests"], f"{r['p50_ms']:.1f}", f"{r['p99_ms']:.1f}",
+                      f"{r['rps']:,.0f}", mb, sum(r["errors"].values())])
+    return harness.table(["server", "batching", "concurrency", "requests", "p50 (ms)", "p99 (ms)", "requests/s",
+                          "mean batch", "errors"], cells)
 
 
 def verdicts(rows: list[dict]) -> list[str]:
@@ -480,8 +484,8 @@ def verdicts(rows: list[dict]) -> list[str]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="Closed-loop HTTP load on POST /v1/act: uvicorn and Ray Serve, "
-                                 "batching on and off, at several concurrencies (see the module docstring).")
+    ap = harness.parser("Closed-loop HTTP load on POST /v1/act: uvicorn and Ray Serve, batching on and off, at "
+                        "several concurrencies (see the module docstring).")
     ap.add_argument("--requests", type=int, default=1500, help="measured requests per level (default %(default)s)")
     ap.add_argument("--duration", type=float, default=10.0, help="cap on a level's measured seconds (default %(default)s)")
     ap.add_argument("--warmup", type=float, default=1.5, help="unmeasured warm-up seconds per level (default %(default)s)")
@@ -496,7 +500,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-split", action="store_true", help="skip the in-process cost split (a few seconds)")
     ap.add_argument("--json", action="store_true", help="print the results as JSON instead of a table")
     ap.add_argument("--_ray-server", dest="ray_server", help=argparse.SUPPRESS)
-    args = ap.parse_args(argv)
+    args = harness.parse(ap, argv, quick={"requests": 30, "duration": 1.0, "warmup": 0.3, "concurrency": [1, 4]})
     if args.ray_server:
         return ray_server_main(json.loads(args.ray_server))
 
@@ -514,7 +518,7 @@ def main(argv=None) -> int:
         tmp = Path(tmp)
         t0 = time.time()
         try:
-            run = Path(args.checkpoint).resolve() if args.checkpoint else make_run(tmp / "run")
+            run = Path(args.checkpoint).resolve() if args.checkpoint else make_run(tmp / "run", args.quick)
             bodies, info = run_episodes(run)
             say(f"policy: {run} ({info['model']} {info['model_config']}); data {info['data']}; "
                 f"{len(bodies)} val_seen episodes; {os.cpu_count()} cores; server torch threads "
@@ -526,19 +530,21 @@ def main(argv=None) -> int:
             if args.only in (None, "uvicorn"):
                 plan += [("uvicorn", args.max_batch_size), ("uvicorn", 1)]
             if args.only in (None, "ray"):
-                plan += [("ray", args.max_batch_size), ("ray", 1)]
+                plan += [("ray", args.max_batch_size)] + ([] if args.quick else [("ray", 1)])
+                if args.quick:  # a Ray Serve start is most of a quick run: the other start adds no code path
+                    say("--quick: Ray Serve with batching on only")
             for kind, batch in plan:
                 ts = time.time()
                 if kind == "uvicorn":
                     srv = start_uvicorn(run, batch, args.batch_wait_ms, args.torch_threads or None, tmp)
                 else:
-                    srv = start_ray(run, batch, args.torch_threads or None, tmp)
+                    srv = start_ray(run, batch, args.torch_threads or None, tmp, num_cpus=2 if args.quick else None)
                 servers.append(srv)
                 say(f"{srv.label}: ready on {srv.url} in {time.time() - ts:.1f}s")
                 try:
                     for c in args.concurrency:
                         level = Level(srv.port, bodies, c, args.requests, args.duration, args.warmup,
-                                      warmup_requests=max(20, 4 * c))
+                                      warmup_requests=4 * c if args.quick else max(20, 4 * c))
                         r = {"server": kind, "max_batch_size": batch, **level.run(scrape_batches(srv.port))}
                         rows.append(r)
                         say(f"  c={c:3d}: {r['requests']} requests in {r['seconds']:.1f}s  p50 {r['p50_ms']:.1f} ms  "

@@ -1,6 +1,7 @@
 """The Tree-Transformer's acting step at this checkout against another git revision, side by side.
 
-    python benchmarks/step_ab.py --base REV [--threads 2] [--rounds 12]
+    python -m benchmarks.step_ab --base REV [--threads 2] [--rounds 12]
+    python -m benchmarks.step_ab --quick      (against HEAD, B = 8, two short rounds on the tiny world)
 
 Both versions of ``vlndist/models/tree_transformer.py`` (this checkout's and ``git show REV:...``, loaded as a
 separate module) get the same weights and the same B = 64 inputs (the default synthetic world, a few steps
@@ -13,7 +14,6 @@ fp32 1024^3 matmul's rate measured in the same run.
 
 from __future__ import annotations
 
-import argparse
 import importlib.util
 import subprocess
 import sys
@@ -23,27 +23,25 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
+from vlndist.data import DataDir
+from vlndist.data.features import FeatureStore
+from vlndist.data.tokenizer import Vocabulary
+from vlndist.env.batch import BatchEnv
+from vlndist.env.config import EnvConfig
+from vlndist.models import InputBuilder, build_policy
 
-from policy_speed import FLOP_FORMULAS, matmul_flops  # noqa: E402
-from vlndist.data import DataDir  # noqa: E402
-from vlndist.data.features import FeatureStore  # noqa: E402
-from vlndist.data.synth import generate_world  # noqa: E402
-from vlndist.data.tokenizer import Vocabulary  # noqa: E402
-from vlndist.env.batch import BatchEnv  # noqa: E402
-from vlndist.env.config import EnvConfig  # noqa: E402
-from vlndist.models import InputBuilder, build_policy  # noqa: E402
+if __package__:
+    from . import harness
+else:  # python benchmarks/step_ab.py: this folder, not the repository root, is on sys.path
+    import harness
 
 MODULE = "vlndist/models/tree_transformer.py"
 
 
 def base_module(rev: str, tmp: Path):
     """The module file at ``rev``, its relative imports made absolute, imported under another name."""
-    text = subprocess.run(["git", "show", f"{rev}:{MODULE}"], cwd=ROOT, check=True, capture_output=True,
+    text = subprocess.run(["git", "show", f"{rev}:{MODULE}"], cwd=harness.ROOT, check=True, capture_output=True,
                           text=True).stdout
     text = text.replace("from .", "from vlndist.models.")
     path = tmp / "base_tree_transformer.py"
@@ -55,24 +53,23 @@ def base_module(rev: str, tmp: Path):
     return mod
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--base", required=True, help="git revision to compare against (e.g. HEAD~3)")
+def main(argv: list[str] | None = None) -> int:
+    ap = harness.parser(__doc__)
+    ap.add_argument("--base", help="git revision to compare against (e.g. HEAD~3; --quick: HEAD)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=12)
-    args = ap.parse_args()
+    args = harness.parse(ap, argv, quick={"base": "HEAD", "rounds": 2})
+    if not args.base:
+        ap.error("--base REV is required")
     torch.set_num_threads(args.threads)
-    B = 64
+    B, batch_s, matmul_s = (8, 0.05, 0.1) if args.quick else (64, 0.25, 1.0)
     with tempfile.TemporaryDirectory() as tmp:
         base = base_module(args.base, Path(tmp))
-        generate_world(Path(tmp) / "w", seed=0)
-        data = DataDir(Path(tmp) / "w")
+        data = DataDir(harness.world(quick=args.quick))
         vocab = Vocabulary.build(e.instruction for e in data.episodes("train"))
         features = FeatureStore.open(data.root, "objects")
         print(f"torch {torch.__version__}, {args.threads} threads, B = {B}, base {args.base}")
-        print("| model | space | base decisions/s | this decisions/s | paired ratio (median) | max logit diff | "
-              "MFLOP/decision | of matmul FLOP/s (this) |")
-        print("|---|---|---|---|---|---|---|---|")
+        rows = []
         for label, cfg, space in [("Tree-Transformer", {}, "tree"),
                                   ("sequential baseline", {"history": "sequence"}, "panoramic")]:
             env = BatchEnv(data, "val_unseen", B, EnvConfig(action_space=space), vocab=vocab)
@@ -94,7 +91,7 @@ def main() -> None:
                 if not torch.equal(fin, torch.isfinite(ln)):
                     raise SystemExit(f"{label}: the two versions mask different candidates")
                 diff = float((lo[fin] - ln[fin]).abs().max())
-                with FlopCounterMode(display=False, custom_mapping=FLOP_FORMULAS) as fc:
+                with harness.flop_counter() as fc:
                     new.act(langs["this"], None, x, only_logits=True)
                 times: dict[str, list[float]] = {"base": [], "this": []}
                 for _ in range(args.rounds):
@@ -102,17 +99,21 @@ def main() -> None:
                         for _ in range(3):
                             m.act(langs[k], None, x, only_logits=True)
                         n, t0 = 0, time.perf_counter()
-                        while time.perf_counter() - t0 < 0.25:
+                        while time.perf_counter() - t0 < batch_s:
                             m.act(langs[k], None, x, only_logits=True)
                             n += 1
                         times[k].append((time.perf_counter() - t0) / n)
-            peak = matmul_flops(1.0)
+            peak = harness.matmul_flops(matmul_s)
             ratio = float(np.median([o / t for o, t in zip(times["base"], times["this"])]))
             flops = fc.get_total_flops()
             best = min(times["this"])
-            print(f"| {label} | {space} | {B / min(times['base']):,.0f} | {B / best:,.0f} | {ratio:.2f}x | {diff:.1e} | "
-                  f"{flops / B / 1e6:.1f} | {flops / best / peak:.1%} (matmul {peak / 1e9:.0f} GFLOP/s) |")
+            rows.append([label, space, f"{B / min(times['base']):,.0f}", f"{B / best:,.0f}", f"{ratio:.2f}x",
+                         f"{diff:.1e}", f"{flops / B / 1e6:.1f}",
+                         f"{flops / best / peak:.1%} (matmul {peak / 1e9:.0f} GFLOP/s)"])
+    harness.print_table(["model", "space", "base decisions/s", "this decisions/s", "paired ratio (median)",
+                         "max logit diff", "MFLOP/decision", "of matmul FLOP/s (this)"], rows)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

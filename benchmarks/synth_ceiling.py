@@ -1,18 +1,22 @@
 """The synthetic world's ceiling: the SR of a Bayes-optimal reader of its instructions.
 
-    python benchmarks/synth_ceiling.py [--config configs/quickstart.yaml] [--split val_unseen] [--grid 9]
+    python -m benchmarks.synth_ceiling [--config configs/quickstart.yaml] [--split val_unseen ...] [--grid 9]
+    python -m benchmarks.synth_ceiling --quick      (the tiny world's val_seen and val_unseen, a 2 x 2 grid)
 
-What limits any agent here is what the instructions say: each one leaves out some turns, landmarks and
-room changes at random (vlndist.data.synth.language). This script rebuilds the config's world exactly
-(`generate.build_one_house`, the same random streams) and, for every instruction of the split, records
-what it says (`realise(..., mentions)`). It then scores an agent that knows the generator: it reads the
-instruction perfectly (turn classes, room types and object names; the synonyms that two names share, such
-as "table", are resolved for it), perceives perfectly, and knows the route prior. For each candidate goal
-of the start (every goal the route sampler could have drawn, with its sampling weight as the prior) it
-computes the probability that the goal's shortest path would produce exactly these mentions (the
-generator's own mention probabilities, marginalised over the instructor's talkativeness p_turn ~ U(0.4,
-0.8) and p_pass ~ U(0.25, 0.7) on a grid), and stops at the viewpoint with the most posterior mass within
-3 m. Its SR is an upper bound for a learned policy in the same world, up to the approximations named in
+What limits any agent here is what the instructions say: each one leaves out some turns, landmarks and room
+changes at random (vlndist.data.synth.language). This script rebuilds the config's world exactly
+(`generate.build_one_house`, the same random streams) and, for every instruction of the split, records what it
+says (`realise(..., mentions)`). Two steps of the generator that it has no public function for are repeated
+here, :func:`episode_mentions` and :func:`route_weights`, and checked against the generator on every house
+(the instructions written to the world's annotations; the routes ``sample_routes`` draws), so a change of the
+generator stops this script instead of skewing its numbers. It then scores an agent that knows the generator:
+it reads the instruction perfectly (turn classes, room types and object names; the synonyms that two names
+share, such as "table", are resolved for it), perceives perfectly, and knows the route prior. For each
+candidate goal of the start (every goal the route sampler could have drawn, with its sampling weight as the
+prior) it computes the probability that the goal's shortest path would produce exactly these mentions (the
+generator's own mention probabilities, marginalised over the instructor's talkativeness p_turn ~ U(0.4, 0.8)
+and p_pass ~ U(0.25, 0.7) on a grid), and stops at the viewpoint with the most posterior mass within 3 m. Its
+SR is an upper bound for a learned policy in the same world, up to the approximations named in
 ``mention_likelihood`` (both in the agent's favour or neutral).
 
 Printed: the ceiling SR, how often the gold goal is the posterior's argmax, the mean posterior mass of the
@@ -22,21 +26,82 @@ the model: it must be 0).
 
 from __future__ import annotations
 
-import argparse
+import copy
+import math
 import sys
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from vlndist.data import DataDir
+from vlndist.data.synth.generate import build_one_house, passed_landmarks
+from vlndist.data.synth.language import realise, route_events
+from vlndist.data.synth.routes import all_pairs, sample_routes
 
-from learner.config import load_config  # noqa: E402
-from vlndist.data.synth.generate import _episode, build_one_house, passed_landmarks  # noqa: E402
-from vlndist.data.synth.language import route_events  # noqa: E402
-from vlndist.data.synth.routes import _COUNT_WEIGHT, all_pairs, sample_routes  # noqa: E402
+if __package__:
+    from . import harness
+else:  # python benchmarks/synth_ceiling.py: this folder, not the repository root, is on sys.path
+    import harness
 
 SUCCESS_M = 3.0
+# the route sampler's weight of a route by its viewpoint count (vlndist/data/synth/routes.py); other counts
+# weigh 0.15; checked against sample_routes on every house (check_route_weights)
+COUNT_WEIGHT = {4: 0.08, 5: 0.3, 6: 0.32, 7: 0.3}
+
+
+class GeneratorMismatch(RuntimeError):
+    """This script's copy of a generator step no longer does what the generator does."""
+
+
+def episode_mentions(rng, house, route, shown, cfg, ids) -> tuple[float, list[str], list[list]]:
+    """The start heading, instructions and per-instruction mentions of ``route`` as the generator draws them
+    from the house's language stream ``rng`` (the same draws in the same order; the generator's own copy is
+    private): a heading, then instructions until ``instructions_per_path`` distinct ones."""
+    heading = round(float(rng.uniform(0.0, 2 * math.pi)), 3)
+    events = route_events(house, route.path, heading, passed_landmarks(house, route, shown), route.stop_object)
+    instructions: list[str] = []
+    mentions: list[list] = []
+    for _ in range(cfg.instructions_per_path * 10):
+        said: list = []
+        text = realise(rng, house, events, said)
+        if text not in instructions:
+            instructions.append(text)
+            mentions.append(said)
+        if len(instructions) == cfg.instructions_per_path:
+            break
+    while len(instructions) < cfg.instructions_per_path:  # a route with almost nothing to say
+        instructions.append(instructions[-1] + " ")
+        mentions.append(mentions[-1])
+    return heading, instructions, mentions
+
+
+def route_weights(house, candidates: list) -> np.ndarray:
+    """The route sampler's (unnormalised) weight of each candidate route: viewpoint counts evened out, routes
+    that leave the start room favoured."""
+    counts: dict[int, int] = {}
+    for r in candidates:
+        counts[r.viewpoints] = counts.get(r.viewpoints, 0) + 1
+    return np.array([COUNT_WEIGHT.get(r.viewpoints, 0.15) / counts[r.viewpoints]
+                     * (1.0 if house.vp_room[r.ends[0]] != house.vp_room[r.ends[1]] else 0.25) for r in candidates])
+
+
+def check_route_weights(rng, house, candidates: list, n: int, routes: list) -> None:
+    """``routes`` (what ``sample_routes`` drew from ``rng``, a copy of its state before) must be what
+    :func:`route_weights` draws."""
+    if not candidates or n <= 0:
+        return
+    w = route_weights(house, candidates)
+    pick = rng.choice(len(candidates), size=min(n, len(candidates)), replace=False, p=w / w.sum())
+    if [candidates[int(i)].ends for i in pick] != [r.ends for r in routes]:
+        raise GeneratorMismatch(f"{house.scan}: route_weights no longer gives sample_routes' draws: update "
+                                "COUNT_WEIGHT / route_weights from vlndist/data/synth/routes.py")
+
+
+def annotated(data: DataDir, split: str) -> dict:
+    """(scan, start viewpoint, heading) -> the split's instructions of that episode, in order."""
+    out: dict = {}
+    for e in sorted(data.episodes(split), key=lambda e: (e.path_id, e.instr_id)):
+        out.setdefault((e.scan, e.start, round(float(e.heading), 3)), []).append(e.instruction.strip())
+    return out
 
 
 def _sig(house, m: tuple) -> tuple:
@@ -117,50 +182,41 @@ def mention_likelihood(house, events: list[tuple], said: list[tuple], p_turn: fl
     return float(f[n])
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default=str(ROOT / "configs" / "quickstart.yaml"))
-    ap.add_argument("--split", default="val_unseen", choices=["val_unseen", "test", "val_seen"])
-    ap.add_argument("--grid", type=int, default=9, help="grid points per talkativeness parameter")
-    args = ap.parse_args()
-    config = load_config(Path(args.config), [])
-    if config.data != "synthetic":
-        raise SystemExit(f"{args.config}: data is {config.data!r}, not the synthetic world")
+def ceiling(config, split: str, grid: list, data: DataDir) -> dict:
+    """The Bayes-optimal reader on every instruction of ``split`` of the config's world."""
     cfg, seed = config.synth_config, config.synthetic_seed
     first = {"val_seen": 0, "val_unseen": cfg.train_houses, "test": cfg.train_houses + cfg.val_unseen_houses}
     count = {"val_seen": cfg.train_houses, "val_unseen": cfg.val_unseen_houses, "test": cfg.test_houses}
-    q = (np.arange(args.grid) + 0.5) / args.grid
-    grid = [(0.4 + 0.4 * a, 0.25 + 0.45 * b) for a in q for b in q]
+    written = annotated(data, split)
     n = wins = argmax_gold = zero = 0
     gold_mass = []
-    for index in range(first[args.split], first[args.split] + count[args.split]):
+    for index in range(first[split], first[split] + count[split]):
         b = build_one_house(cfg, seed, index)
         house = b.house
-        if args.split == "val_seen":
-            routes = sample_routes(b.r_routes, house, b.candidates,
-                                   cfg.train_paths_per_house + cfg.val_seen_paths_per_house)
+        n_routes = (cfg.train_paths_per_house + cfg.val_seen_paths_per_house if split == "val_seen"
+                    else cfg.unseen_paths_per_house)
+        probe = copy.deepcopy(b.r_routes)
+        routes = sample_routes(b.r_routes, house, b.candidates, n_routes)
+        check_route_weights(probe, house, b.candidates, n_routes, routes)
+        if split == "val_seen":
             # a train house's language stream makes its train episodes first: replay them
             for r in routes[:cfg.train_paths_per_house]:
-                _episode(b.r_language, house, r, b.shown, cfg, 0, b.ids)
+                episode_mentions(b.r_language, house, r, b.shown, cfg, b.ids)
             routes = routes[cfg.train_paths_per_house:]
-        else:
-            routes = sample_routes(b.r_routes, house, b.candidates, cfg.unseen_paths_per_house)
         dist, _ = all_pairs(house)
-        counts: dict[int, int] = {}
-        for r in b.candidates:
-            counts[r.viewpoints] = counts.get(r.viewpoints, 0) + 1
         by_start: dict[int, list] = {}
-        for r in b.candidates:
-            leaves = house.vp_room[r.ends[0]] != house.vp_room[r.ends[1]]
-            w = _COUNT_WEIGHT.get(r.viewpoints, 0.15) / counts[r.viewpoints] * (1.0 if leaves else 0.25)
+        for r, w in zip(b.candidates, route_weights(house, b.candidates)):
             by_start.setdefault(r.ends[0], []).append((r, w))
         for route in routes:
-            mentions: list = []
-            ep, _ = _episode(b.r_language, house, route, b.shown, cfg, 0, b.ids, mentions)
+            heading, texts, mentions = episode_mentions(b.r_language, house, route, b.shown, cfg, b.ids)
+            key = (house.scan, b.ids[route.ends[0]], heading)
+            if written.get(key) != [t.strip() for t in texts]:
+                raise GeneratorMismatch(f"{house.scan}: episode_mentions no longer makes the world's instructions "
+                                        f"for the episode at {key}: update it from vlndist/data/synth/generate.py")
             cands = by_start[route.ends[0]]
             goals = np.array([r.ends[1] for r, _ in cands])
             prior = np.array([w for _, w in cands])
-            events = [route_events(house, r.path, ep["heading"], passed_landmarks(house, r, b.shown), r.stop_object)
+            events = [route_events(house, r.path, heading, passed_landmarks(house, r, b.shown), r.stop_object)
                       for r, _ in cands]
             gold = route.ends[1]
             for said in mentions:
@@ -178,12 +234,31 @@ def main() -> None:
                 argmax_gold += goals[int(np.argmax(post))] == gold
                 gold_mass.append(float(post[dist[gold, goals] <= SUCCESS_M].sum()))
                 n += 1
-    print(f"world: {args.config} (synthetic seed {seed}), split {args.split}: {n} instructions")
-    print(f"| Bayes-optimal reader | SR (stop at the most probable 3 m region) | {wins / n:.3f} |")
-    print(f"| | gold goal is the posterior's argmax | {argmax_gold / n:.3f} |")
-    print(f"| | mean posterior mass within 3 m of the gold goal | {np.mean(gold_mass):.3f} |")
-    print(f"| | gold paths given zero likelihood (model check, must be 0) | {zero} |")
+    return {"n": n, "sr": wins / n, "argmax": argmax_gold / n, "mass": float(np.mean(gold_mass)), "zero": int(zero)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = harness.parser(__doc__)
+    ap.add_argument("--config", default=str(harness.CONFIGS / "quickstart.yaml"))
+    ap.add_argument("--split", nargs="+", default=["val_unseen"], choices=["val_unseen", "test", "val_seen"])
+    ap.add_argument("--grid", type=int, default=9, help="grid points per talkativeness parameter")
+    args = harness.parse(ap, argv, quick={"config": "smoke.yaml", "split": ["val_seen", "val_unseen"], "grid": 2})
+    config = harness.config(args.config, quick=args.quick)
+    if config.data != "synthetic":
+        raise SystemExit(f"{args.config}: data is {config.data!r}, not the synthetic world")
+    data = DataDir(harness.data_dir(config))  # the world as written: what the replayed instructions must match
+    q = (np.arange(args.grid) + 0.5) / args.grid
+    grid = [(0.4 + 0.4 * a, 0.25 + 0.45 * b) for a in q for b in q]
+    for split in args.split:
+        r = ceiling(config, split, grid, data)
+        print(f"world: {args.config} (synthetic seed {config.synthetic_seed}), split {split}: {r['n']} instructions")
+        harness.print_table(["agent", "quantity", "value"], [
+            ["Bayes-optimal reader", "SR (stop at the most probable 3 m region)", f"{r['sr']:.3f}"],
+            ["", "gold goal is the posterior's argmax", f"{r['argmax']:.3f}"],
+            ["", "mean posterior mass within 3 m of the gold goal", f"{r['mass']:.3f}"],
+            ["", "gold paths given zero likelihood (model check, must be 0)", r["zero"]]])
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

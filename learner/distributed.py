@@ -80,7 +80,7 @@ class RayEvaluators:
     def evaluate(self, split: str, version: int, weights: dict, limit: int = 0) -> tuple[dict, dict]:
         import ray
 
-        from actors.remote import make_evaluator_actor
+        from vlndist.eval.actor import make_evaluator_actor
 
         if split not in self.actors:
             actor = make_evaluator_actor(self.spec.evaluator(split), cpus=self.config.evaluator_cpus,

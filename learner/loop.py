@@ -19,9 +19,8 @@ import time
 
 import numpy as np
 
-from vlndist import metrics
 from vlndist.data.paths import atomic_write_bytes
-from vlndist.eval.report import eval_metrics, record_evaluation
+from vlndist.eval.report import eval_metrics, format_rows, record_evaluation
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import TrainConfig
@@ -151,7 +150,7 @@ def run_training(config: TrainConfig, setup: RunSetup, transport: Transport, tra
         atomic_write_bytes(run / "model_uri.txt", (model_uri + "\n").encode())
         say(f"\n== {config.name}: best policy (selected on {config.select_split}), {step} updates, "
             f"{time.time() - t0:.0f} s{transport.summary()}")
-        say(metrics.format_rows(list(results.items())))
+        say(format_rows(list(results.items())))
         tracker.end("FINISHED")
         return results
     except BaseException:

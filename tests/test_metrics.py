@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from vlndist import metrics as M
+from vlndist.eval.report import format_table
 
 
 def dist_matrix(g, nodes):
@@ -261,14 +262,14 @@ def test_pool_none_denominators_and_infinite_ne(tg, wg):
     s = M.pool([ok, bad])
     assert s["ne"] == 0.0 and s["ne_unreachable"] == 1
     assert s["sr"] == 0.5
-    assert "WARNING" in M.format_table(s)
+    assert "WARNING" in format_table(s)
     empty = M.pool([])
     assert empty["n"] == 0 and empty["sr"] is None and empty["get_back_rate"] is None
 
 
 def test_format_table(tg):
     s = M.pool([M.episode_record(tg, w, REF) for w in (WALK_A, WALK_D)])
-    text = M.format_table(s)
+    text = format_table(s)
     lines = text.splitlines()
     for name in ("SR", "NE", "TL", "SPL", "OSR", "nDTW", "SDTW", "CLS", "#BT", "Iden.nDTW",
                  "RepErr%", "GetBack%", "BackPrev%"):
@@ -278,5 +279,5 @@ def test_format_table(tg):
     assert "1.000" in lines[2]  # SR
     assert "20.00%" in text  # repeated error rate 3/15
     assert "WARNING" not in text
-    none_text = M.format_table(M.pool([M.episode_record(tg, [0, 1, 2, 3], REF)]))
+    none_text = format_table(M.pool([M.episode_record(tg, [0, 1, 2, 3], REF)]))
     assert " -" in none_text.splitlines()[4]

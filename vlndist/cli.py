@@ -48,8 +48,8 @@ def _print_stats(stats: dict) -> None:
 
 
 def _eval_file(args) -> int:
-    from . import metrics
     from .data import DataDir
+    from .eval.report import format_table
     from .eval.scoring import json_summary, parse_results, score_results
 
     data = DataDir(args.data)
@@ -58,7 +58,7 @@ def _eval_file(args) -> int:
         raise FileNotFoundError(f"results file not found: {path}")
     results = parse_results(path.read_bytes(), str(path))
     summary, _ = score_results(data, args.split, results, str(path), allow_missing=args.allow_missing)
-    print(metrics.format_table(summary))
+    print(format_table(summary))
     if args.json:
         print(json_summary(summary))
     return 0
@@ -68,6 +68,7 @@ def _baseline(args) -> int:
     from . import metrics
     from .baselines import make_agent, run_agent
     from .data import DataDir
+    from .eval.report import format_table
     from .eval.scoring import episode_record, json_summary, write_results
 
     data = DataDir(args.data)
@@ -75,7 +76,7 @@ def _baseline(args) -> int:
     episodes = {e.instr_id: e for e in data.episodes(args.split)}
     summary = metrics.pool([episode_record(data, episodes[i], w) for i, w in walks.items()])
     print(f"{args.agent} agent on {args.split}:")
-    print(metrics.format_table(summary))
+    print(format_table(summary))
     if args.results:
         write_results(Path(args.results), {i: [data.scan(episodes[i].scan).viewpoint_ids[v] for v in w]
                                            for i, w in walks.items()})
@@ -91,6 +92,7 @@ def _quickstart(args) -> int:
     from .data import DataDir
     from .data.synth import SynthConfig, generate_world
     from .data.synth.stats import world_statistics
+    from .eval.report import format_rows
     from .eval.scoring import episode_record
 
     out = Path(args.out)
@@ -105,7 +107,7 @@ def _quickstart(args) -> int:
         walks = run_agent(data, args.split, make_agent(name, data), seed=args.seed)
         rows.append((name, metrics.pool([episode_record(data, episodes[i], w) for i, w in walks.items()])))
     print(f"\n== baseline agents on {args.split} ({len(episodes)} instructions)")
-    print(metrics.format_rows(rows))
+    print(format_rows(rows))
     return 0
 
 

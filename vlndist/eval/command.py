@@ -39,10 +39,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from .. import metrics
 from . import analysis
 from .policy import PolicyEvaluator
-from .report import episode_pictures, log_to_mlflow, protocol_tag
+from .report import episode_pictures, format_table, log_to_mlflow, protocol_tag
 from .scoring import json_summary, score_results, write_results
 
 FORCED_ERROR_KS = (0, 1, 2, 3)
@@ -136,7 +135,7 @@ def _run_eval(args, source, data_dir: Path, gold_from_world: bool = False) -> in
     print(f"{source.label}: {ev.meta['model']} on {args.split} ({result.n} instructions"
           f"{', gold paths from world.json' if gold_from_world else ''}), "
           f"{protocol_tag(env)}, max_steps {env['max_steps']}, {result.wall_s:.1f} s")
-    print(metrics.format_table(result.summary))
+    print(format_table(result.summary))
 
     (out / "metrics.json").write_text(json_summary(result.summary) + "\n")
     write_results(out / "results.json", result.trajectories)

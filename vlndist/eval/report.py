@@ -1,12 +1,15 @@
-"""What an evaluation leaves behind: the files of a split (``metrics.json``, ``results.json``), its metrics in
-MLflow (the keys of :data:`vlndist.metrics.SUMMARY_KEYS`, under a prefix), and pictures of chosen episodes.
+"""What an evaluation leaves behind: the tables of a pooled summary, the files of a split (``metrics.json``,
+``results.json``), its metrics in MLflow (the keys of :data:`vlndist.metrics.SUMMARY_KEYS`, under a prefix),
+and pictures of chosen episodes.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
+from typing import Sequence
 
 from .. import metrics
 from ..data import DataDir
@@ -14,6 +17,57 @@ from ..data.paths import atomic_write_bytes
 from .scoring import json_summary, write_results
 
 
+# --- tables ---------------------------------------------------------------------------------------------
+def _fmt(x, spec: str) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float) and math.isnan(x):
+        return "nan"
+    return format(x, spec)
+
+
+_TABLE_COLUMNS = (("SR", "sr", ".3f"), ("NE", "ne", ".2f"), ("TL", "tl", ".2f"), ("SPL", "spl", ".3f"),
+                  ("OSR", "osr", ".3f"), ("nDTW", "ndtw", ".3f"), ("SDTW", "sdtw", ".3f"),
+                  ("CLS", "cls", ".3f"), ("#BT", "backtracks", ".2f"))
+
+
+def format_rows(rows: Sequence[tuple[str, dict]]) -> str:
+    """One line per named summary (agents, variants): the eight standard metrics and #BT."""
+    w = max([len(name) for name, _ in rows] + [6]) + 2
+    lines = ["".ljust(w) + "".join(h.rjust(8) for h, _, _ in _TABLE_COLUMNS) + "n".rjust(7)]
+    for name, summary in rows:
+        vals = "".join(_fmt(summary.get(k), spec).rjust(8) for _, k, spec in _TABLE_COLUMNS)
+        lines.append(name.ljust(w) + vals + str(summary.get("n", "-")).rjust(7))
+    return "\n".join(lines)
+
+
+def format_table(summary: dict) -> str:
+    """Fixed-width text table of a :func:`pool` summary: the eight standard metrics, then the
+    analyses (rates as percentages).  Missing/None entries print as ``-``."""
+    w = 10
+    std = [("SR", "sr", ".3f"), ("NE", "ne", ".2f"), ("TL", "tl", ".2f"), ("SPL", "spl", ".3f"),
+           ("OSR", "osr", ".3f"), ("nDTW", "ndtw", ".3f"), ("SDTW", "sdtw", ".3f"),
+           ("CLS", "cls", ".3f")]
+    ana = [("#BT", "backtracks", ".2f"), ("Iden.nDTW", "identified_ndtw", ".3f"),
+           ("dnDTW", "delta_ndtw", ".3f"), ("RepErr%", "repeated_error_rate", ".2%"),
+           ("GetBack%", "get_back_rate", ".2%"), ("BackPrev%", "back_to_previous_rate", ".2%")]
+
+    def block(cols):
+        head = "".join(name.rjust(w) for name, _, _ in cols)
+        vals = "".join(_fmt(summary.get(key), spec).rjust(w) for _, key, spec in cols)
+        return [head, vals]
+
+    lines = [f"episodes: {summary.get('n', '-')}"]
+    lines += block(std)
+    lines += block(ana)
+    unreachable = summary.get("ne_unreachable", 0) or 0
+    if unreachable:
+        lines.append(f"WARNING: {unreachable} episode(s) with unreachable goal (NE = inf) "
+                     "excluded from the NE mean")
+    return "\n".join(lines)
+
+
+# --- files and MLflow -------------------------------------------------------------------------------------
 def eval_metrics(prefix: str, summary: dict) -> dict:
     """``{prefix/key: value}`` of a pooled summary, for every key of :data:`vlndist.metrics.SUMMARY_KEYS`."""
     return {f"{prefix}/{k}": summary.get(k) for k in metrics.SUMMARY_KEYS}
