@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from vlndist.data import DataDir
-from vlndist.data.features import FeatureStore
+from vlndist.data.features import open_features
 from vlndist.env.batch import BatchEnv
 from vlndist.env.config import EnvConfig
 from vlndist.models import InputBuilder, Language, build_policy
@@ -58,8 +58,9 @@ class WorkerSpec:
     varied per use (:meth:`replace`: an evaluator's split, batch, env options and seed). Small and
     picklable: a Ray actor receives it as its one argument (the vocabulary is a few thousand words).
 
-    ``split``: a split name, or a list of :class:`~vlndist.data.Episode` to run; ``features``: the
-    FeatureStore back-end (``objects``) and ``feature_options`` its options; ``ablate``: ``none``,
+    ``split``: a split name, or a list of :class:`~vlndist.data.Episode` to run; ``feature_options``: the
+    feature store's options (:func:`vlndist.data.features.open_features`: its kind, file, object back-end
+    settings); ``ablate``: ``none``,
     ``language`` (instructions replaced by padding) or ``vision`` (features replaced by zeros)."""
 
     data_dir: str
@@ -73,7 +74,6 @@ class WorkerSpec:
     seed: int = 0
     worker_id: int = 0
     ablate: str = "none"
-    features: str = "objects"
 
     def __post_init__(self):
         if self.ablate not in ABLATIONS:
@@ -100,7 +100,7 @@ class RolloutWorker:
         self.data = DataDir(spec.data_dir)
         self.vocab = vocab = spec.vocab
         self.env = BatchEnv(self.data, spec.split, spec.batch_size, spec.env_config.replace(seed=spec.seed), vocab=vocab)
-        self.features = FeatureStore.open(self.data.root, spec.features, **(spec.feature_options or {}))
+        self.features = open_features(self.data.root, spec.feature_options)
         if spec.ablate == "language":
             self.env.blank_instructions()
         self.inputs = InputBuilder(self.env.world, self.features, zero_features=spec.ablate == "vision")

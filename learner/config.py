@@ -133,6 +133,10 @@ class TrainConfig:
     feature_vocab: str = "train"  # objects -> feature index: "train" (vocabulary of the train scans) or "hash"
     feature_room_prefix: str = "token"  # "bath#cabinet": room word as its own token ("token"), dropped, or "join"ed
     feature_weighting: str = "area"  # a token's value in a view: "area" (log(1 + 100 x box area)) or "presence"
+    # where features come from: {kind: objects | tsv | hdf5 | objects+tsv | objects+hdf5, path: FILE}; an image
+    # kind reads R2R TSV (base64 float32 36 x D) or HDF5 (scan_viewpoint -> (36, D)) from path (default: the
+    # single such file in the data directory's features/); objects+... puts both side by side
+    features: dict = field(default_factory=dict)
     envs: int = 32
     batch_episodes: int = 32
     lr: float = 3e-4
@@ -213,6 +217,7 @@ class TrainConfig:
         if not (isinstance(self.lr, (int, float)) and self.lr > 0):
             raise ValueError(f"config lr={self.lr!r} is invalid: expected a positive number")
         self.sac_config  # validates the SAC-discrete options, naming a bad one
+        self.feature_spec  # validates the features options
 
     @property
     def sac_config(self):
@@ -254,8 +259,14 @@ class TrainConfig:
 
     @property
     def feature_spec(self) -> FeatureSpec:
-        """How observations become features (the ``feature_*`` keys)."""
-        return FeatureSpec(self.feature_dim, self.feature_vocab, self.feature_room_prefix, self.feature_weighting)
+        """How observations become features (``features`` and the ``feature_*`` keys)."""
+        if not isinstance(self.features, dict):
+            raise ValueError(f"config features={self.features!r} is invalid: expected a mapping with kind (and path)")
+        unknown = sorted(set(self.features) - {"kind", "path"})
+        if unknown:
+            raise ValueError(f"config features.{unknown[0]} is unknown; known: kind, path")
+        return FeatureSpec(self.feature_dim, self.feature_vocab, self.feature_room_prefix, self.feature_weighting,
+                           kind=self.features.get("kind", "objects"), path=str(self.features.get("path") or ""))
 
     def ray_options_set(self) -> list[str]:
         """The Ray-mode keys (actor placement, fragments, policy lag, failures) this config sets to other than

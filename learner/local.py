@@ -77,7 +77,8 @@ class LocalEvaluators:
 
     def evaluate(self, split: str, version: int, weights: dict, limit: int = 0) -> tuple[dict, dict]:
         if split not in self.workers:
-            self.workers[split] = RolloutWorker(self.spec.evaluator(split))
+            with torch.random.fork_rng(devices=[]):  # its initial weights are overwritten: training's draws stay
+                self.workers[split] = RolloutWorker(self.spec.evaluator(split))
         self.workers[split].set_weights(weights, version)
         return evaluate_split(self.workers[split], limit)
 

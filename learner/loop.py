@@ -10,6 +10,11 @@ the selection split is evaluated greedily and the best policy so far is kept in 
 split is evaluated with the selected weights (``RUN/eval/<split>/metrics.json`` and ``results.json``), and
 the selected policy is logged as an MLflow model (``RUN/model_uri.txt``; registered under ``register_model``
 with ``register_alias`` when the config names one).
+
+The policy at the end of every phase is kept too, with its evaluation of each ``eval_splits`` split, in
+``RUN/phases/NN-ALGO/`` (``01-bc/policy/``, ``01-bc/eval/<split>/metrics.json``, ``01-bc/config.yaml``; MLflow
+``phases/NN-ALGO/<split>/<metric>``): a directory ``vlndist eval --checkpoint`` accepts, so what each phase added
+is measured from one run.
 """
 
 from __future__ import annotations
@@ -80,7 +85,22 @@ def run_training(config: TrainConfig, setup: RunSetup, transport: Transport, tra
             learner.eval_policy.save(run / "policy", setup.vocab, {"feature_options": setup.feature_options,
                                                                    "env": config.env, "update": step})
 
+    def keep_phase(k: int, phase) -> None:
+        """RUN/phases/NN-ALGO/: the policy as phase k leaves it (the evaluated weights) and its evaluations."""
+        d = run / "phases" / f"{k + 1:02d}-{phase.algo}"
+        weights = learner.eval_weights()
+        learner.eval_policy.save(d / "policy", setup.vocab, {"feature_options": setup.feature_options,
+                                                             "env": config.env, "update": step, "phase": k + 1})
+        atomic_write_bytes(d / "config.yaml", (run / "config.yaml").read_bytes())
+        figures = []
+        for split in config.eval_splits:
+            summary, trajectories = evaluator.evaluate(split, learner.version, weights)
+            record_evaluation(d, split, summary, trajectories, tracker, step, key=f"phases/{d.name}/{split}")
+            figures.append(f"{split} SR {summary['sr']:.3f}")
+        say(f"[{time.time() - t0:6.0f}s] phase {k + 1} ({phase.algo}) ends at update {step}: {', '.join(figures)}")
+
     schedule = [(k, phase, u) for k, phase in enumerate(config.phases) for u in range(phase.updates)]
+    running = None  # the phase whose updates run now, until it is kept
     progress = Progress(len(schedule), config.time_budget_s, stream=_Null() if quiet else None)
     try:
         for i, (k, phase, u) in enumerate(schedule):
@@ -88,6 +108,7 @@ def run_training(config: TrainConfig, setup: RunSetup, transport: Transport, tra
                 continue  # done before the checkpoint this run resumed from
             if config.time_budget_s and time.time() - t0 > config.time_budget_s:
                 break
+            running = (k, phase)
             algo = phase.algorithm
             beta = phase.rollout_beta(u)
             learner.set_lr(phase.learning_rate(u, config.lr))
@@ -126,6 +147,9 @@ def run_training(config: TrainConfig, setup: RunSetup, transport: Transport, tra
                     f"nDTW {summary['ndtw']:.3f}")
                 progress.figures[f"{config.select_split}_sr"] = summary["sr"]
                 select(summary)
+            if u == phase.updates - 1:  # kept before a checkpoint at this update, so a resumed run has it
+                keep_phase(k, phase)
+                running = None
             if step % config.checkpoint_every == 0:
                 source.restart(step)
                 transport.before_checkpoint(step, replay)
@@ -133,6 +157,8 @@ def run_training(config: TrainConfig, setup: RunSetup, transport: Transport, tra
                                                      "episodes": source.episodes_done, "replay": replay})
         progress.close()
         transport.end_rollouts()
+        if running is not None:  # the time budget ended a phase early
+            keep_phase(*running)
         if best is None or step % config.eval_every:
             summary, _ = evaluator.evaluate(config.select_split, learner.version, learner.eval_weights(),
                                             config.eval_limit)

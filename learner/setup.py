@@ -13,7 +13,7 @@ import yaml
 
 from actors.rollout import WorkerSpec
 from vlndist.data import DataDir
-from vlndist.data.features import FeatureStore
+from vlndist.data.features import FeatureStore, open_features
 from vlndist.data.paths import atomic_write_bytes
 from vlndist.data.spec import feature_words
 from vlndist.data.tokenizer import Vocabulary
@@ -59,12 +59,20 @@ def prepare_run(config: TrainConfig, out: Path | None) -> RunSetup:
     vocab = Vocabulary.build(e.instruction for e in data.episodes(config.train_split))
     vocab.save(run / "vocab.json")
     feature_options = config.feature_spec.options(data, config.train_split)
-    features = FeatureStore.open(data_dir, "objects", **feature_options)
+    features = open_features(data_dir, feature_options)
+    if config.feature_spec.kind != "objects":  # an image file must cover every house the run visits
+        features.validate(data.scan(name) for name in _scans_of(data, [config.train_split, config.select_split,
+                                                                        *config.eval_splits]))
     policy = build_policy(config.model, config.model_config, len(vocab), features.dim)
-    policy.set_feature_words(feature_words(vocab, feature_options))
+    policy.set_feature_words(feature_words(vocab, feature_options, features.dim))
     learner = Learner(policy, data, config.train_split, env_config.replace(shuffle=True), vocab, features,
                       config.batch_episodes, lr=config.lr, grad_clip=config.grad_clip, config=config,
                       ablate=config.ablate, device=resolve_device(config.learner_device),
                       weight_average=config.weight_average, algorithms=tuple(p.algo for p in config.phases))
     spec = WorkerSpec.from_config(config, data_dir, vocab, feature_options)
     return RunSetup(run, data_dir, data, env_config, vocab, feature_options, features, policy, learner, spec)
+
+
+def _scans_of(data: DataDir, splits: list[str]) -> list[str]:
+    """The houses of these splits, each once, in order (an image feature file must cover them all)."""
+    return list(dict.fromkeys(e.scan for split in dict.fromkeys(splits) for e in data.episodes(split)))

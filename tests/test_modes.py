@@ -143,3 +143,27 @@ def test_local_mode_refuses_what_only_ray_mode_does(tmp_path):
         with pytest.raises(ValueError, match=f"config {key}: Ray-mode options.*--address"):
             train(load_config(SMOKE, [key]), tmp_path / "run", quiet=True)
         assert not (tmp_path / "run").exists()  # refused before anything is written
+
+
+def test_each_phase_keeps_its_policy_and_evaluation(smoke_runs, tmp_path):
+    import json
+
+    from vlndist import cli
+
+    for run in smoke_runs:
+        phases = sorted(p.name for p in (run / "phases").iterdir())
+        assert phases == ["01-bc", "02-dagger", "03-reinforce"]
+        for name in phases:
+            d = run / "phases" / name
+            assert (d / "policy" / "weights.safetensors").is_file() and (d / "config.yaml").is_file()
+            assert 0 <= json.loads((d / "eval" / "val_seen" / "metrics.json").read_text())["sr"] <= 1
+        client, mrun = mlflow_run(run)
+        # the BC phase ends at update 6, where the selection evaluated the same weights on all of val_seen
+        [selected] = [m.value for m in client.get_metric_history(mrun.info.run_id, "eval/val_seen/sr") if m.step == 6]
+        bc = json.loads((run / "phases" / "01-bc" / "eval" / "val_seen" / "metrics.json").read_text())
+        assert bc["sr"] == pytest.approx(selected)
+        assert mrun.data.metrics["phases/03-reinforce/val_seen/sr"] >= 0
+    out = tmp_path / "eval-bc"
+    assert cli.main(["eval", "--checkpoint", str(smoke_runs[0] / "phases" / "01-bc"), "--split", "val_seen",
+                     "--limit", "8", "--pictures", "0", "--out", str(out)]) == 0
+    assert json.loads((out / "metrics.json").read_text())["n"] == 8

@@ -12,9 +12,13 @@ Observations carry ids; models gather features here (DESIGN principle 1). Back-e
   ``"area"`` (the summed box area, as above) or ``"presence"`` (1 where the token is seen in the view, else
   0: a measure of what the area weighting buys).
 - ``tsv``: the R2R TSV (``scanId, viewpointId, image_w, image_h, vfov, features``; base64 float32 (36, 2048)).
-- ``hdf5``: one dataset per viewpoint, key ``f"{scan}_{viewpoint}"``, shape (36, D), read lazily.
+- ``hdf5``: one dataset per viewpoint, key ``f"{scan}_{viewpoint}"``, shape (36, D), read lazily by ``get`` /
+  ``gather``; ``array`` (what the models gather from) converts them once into the cache.
 
-``objects`` and ``tsv`` are converted once into a ``.npy`` file in the cache directory and memory-mapped, so
+A run picks its store with a *kind* (:func:`open_features`): ``objects``, ``tsv``, ``hdf5``, or an object store
+and an image store concatenated along D (``objects+tsv``, ``objects+hdf5``).
+
+``objects``, ``tsv`` (and ``hdf5``'s ``array``) are converted once into a ``.npy`` file in the cache directory and memory-mapped, so
 every process on a machine shares one copy through the page cache. A wrong shape, a missing included
 viewpoint or a corrupt row is a DataError naming the file and the key.
 """
@@ -38,6 +42,7 @@ from .paths import atomic_write_bytes, cache_dir
 from .scan import Scan
 
 BACKENDS = ("objects", "tsv", "hdf5")
+KINDS = ("objects", "tsv", "hdf5", "objects+tsv", "objects+hdf5")  # what a config's features.kind may be
 ROOM_PREFIX = ("token", "drop", "join")
 WEIGHTING = ("area", "presence")
 _CACHE_VERSION = 2
@@ -286,6 +291,25 @@ class H5FeatureStore(FeatureStore):
         self._names = names
         self.row = {k: i for i, k in enumerate(self.keys)}
         self.source, self.backend, self._scan_rows = str(path), "hdf5", {}
+        self._array = None
+
+    @property
+    def array(self) -> np.ndarray:
+        """Every dataset in one (N, 36, D) array: converted once into the cache (checking each dataset's shape
+        and values) and memory-mapped, so the processes of a node share one copy."""
+        if self._array is None:
+            path = Path(self.source)
+            st = path.stat()
+            key = hashlib.blake2b(f"{path.resolve()}:{st.st_size}:{st.st_mtime_ns}:{_CACHE_VERSION}".encode(),
+                                  digest_size=10).hexdigest()
+
+            def fill(out: np.ndarray) -> None:
+                for r in range(len(self._names)):
+                    out[r] = self._read(r)
+
+            self._array = _cached_array(cache_dir("features") / f"hdf5-{key}", (len(self.keys), NUM_VIEWS, self._dim),
+                                        fill, self.keys)
+        return self._array
 
     @property
     def dim(self) -> int:
@@ -357,3 +381,67 @@ def _cached_array(base: Path, shape: tuple[int, ...], fill, keys) -> np.ndarray:
     os.replace(tmp, npy)
     atomic_write_bytes(meta, json.dumps([list(k) for k in keys]).encode())
     return np.load(npy, mmap_mode="r")
+
+
+class ConcatFeatureStore(FeatureStore):
+    """Several stores' features of the same viewpoints side by side: (36, D_1 + D_2 + ...) per viewpoint."""
+
+    def __init__(self, stores: list[FeatureStore]):
+        self.stores = stores
+        self.source = " + ".join(st.source for st in stores)
+        self.backend = "+".join(st.backend for st in stores)
+        self.keys = [k for k in stores[0].keys if all(k in st for st in stores[1:])]
+        self.row = {k: i for i, k in enumerate(self.keys)}
+        self._scan_rows = {}
+
+    @property
+    def dim(self) -> int:
+        return sum(st.dim for st in self.stores)
+
+    @property
+    def array(self) -> np.ndarray:
+        """The parts' arrays side by side, (N, 36, D_1 + D_2 + ...): written once into the cache (keyed by the
+        parts' own cache files) and memory-mapped."""
+        if getattr(self, "_array", None) is None:
+            parts = [st.array for st in self.stores]
+            names = [str(getattr(a, "filename", "")) for a in parts]
+            rows = [np.array([st.row[k] for k in self.keys], dtype=np.int64) for st in self.stores]
+            shape = (len(self.keys), NUM_VIEWS, self.dim)
+            if not all(names):  # a part held in memory: so is the whole
+                self._array = np.concatenate([a[r] for a, r in zip(parts, rows)], axis=-1)
+                return self._array
+            key = hashlib.blake2b("|".join(names + [str(_CACHE_VERSION)]).encode(), digest_size=10).hexdigest()
+
+            def fill(out: np.ndarray) -> None:
+                at = 0
+                for a, r in zip(parts, rows):
+                    out[:, :, at:at + a.shape[2]] = a[r]
+                    at += a.shape[2]
+
+            self._array = _cached_array(cache_dir("features") / f"concat-{key}", shape, fill, self.keys)
+        return self._array
+
+    def get(self, scan: str, viewpoint: str) -> np.ndarray:
+        return np.concatenate([st.get(scan, viewpoint) for st in self.stores], axis=-1)
+
+    def gather(self, scan: Scan, viewpoints) -> np.ndarray:
+        return np.concatenate([st.gather(scan, viewpoints) for st in self.stores], axis=-1)
+
+
+def open_features(data_dir: Path, options: dict | None = None) -> FeatureStore:
+    """The store a run's (or a saved policy's) feature options name: ``kind`` (one of :data:`KINDS`; default
+    ``objects``), ``path`` (the TSV / HDF5 file of an image kind; default: the single one in
+    ``data_dir/features``), and the object back-end's options (``dim``, ``vocab``, ``room_prefix``,
+    ``weighting``). A bad kind is a ValueError naming it; a bad file, key or shape a DataError naming them."""
+    options = dict(options or {})
+    kind = options.pop("kind", "objects")
+    path = options.pop("path", None)
+    if kind not in KINDS:
+        raise ValueError(f"features kind {kind!r} is invalid: expected one of {', '.join(KINDS)}")
+    stores = []
+    for part in kind.split("+"):
+        if part == "objects":
+            stores.append(FeatureStore.open(data_dir, "objects", **options))
+        else:
+            stores.append(FeatureStore.open(data_dir, part, path=Path(path) if path else None))
+    return stores[0] if len(stores) == 1 else ConcatFeatureStore(stores)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .dataset import DataDir
-from .features import object_vocabulary
+from .features import KINDS, object_vocabulary
 from .paths import bytes_digest, cache_dir, r2r_dir
 
 
@@ -58,19 +58,36 @@ class DataSpec:
 
 @dataclass(frozen=True)
 class FeatureSpec:
-    """The object feature back-end: ``dim`` features; ``vocab`` ``"train"`` (one index per object token of
-    the training split's houses) or ``"hash"``; ``room_prefix`` and ``weighting`` as FeatureStore takes them."""
+    """Where features come from: ``kind`` (``objects``, ``tsv``, ``hdf5``, ``objects+tsv``, ``objects+hdf5``) and
+    ``path``, the TSV / HDF5 file of an image kind ("": the single one in the data directory's features/).
+    The object back-end: ``dim`` features; ``vocab`` ``"train"`` (one index per object token of the training
+    split's houses) or ``"hash"``; ``room_prefix`` and ``weighting`` as FeatureStore takes them."""
 
     dim: int = 256
     vocab: str = "train"
     room_prefix: str = "token"
     weighting: str = "area"
+    kind: str = "objects"
+    path: str = ""
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"config features.kind={self.kind!r} is invalid: expected one of {', '.join(KINDS)}")
+        if self.path and self.kind == "objects":
+            raise ValueError(f"config features.path={self.path!r} is set, but features.kind is objects (the object "
+                             "features come from the data directory's objects/): use kind tsv, hdf5 or objects+...")
 
     def options(self, data: DataDir, train_split: str) -> dict:
-        """The FeatureStore options: its size and, unless hashing, the token vocabulary of the training
-        split's houses (saved with the policy, so other data directories map tokens the same way);
-        room_prefix and weighting only where they differ from the defaults, so older policies read the same."""
+        """The options of :func:`vlndist.data.features.open_features`, saved with the policy: the kind and the
+        image file's absolute path (for an image kind); for the object back-end its size and, unless hashing,
+        the token vocabulary of the training split's houses (so other data directories map tokens the same
+        way), room_prefix and weighting only where they differ from the defaults, so older policies read the
+        same."""
+        if "objects" not in self.kind:
+            return {"kind": self.kind, **self._image_path(data)}
         options = {"dim": self.dim}
+        if self.kind != "objects":
+            options.update(kind=self.kind, **self._image_path(data))
         if self.room_prefix != "token":
             options["room_prefix"] = self.room_prefix
         if self.weighting != "area":
@@ -80,11 +97,21 @@ class FeatureSpec:
             options["vocab"] = object_vocabulary(data.root / "objects", scans, self.dim, self.room_prefix)
         return options
 
+    def _image_path(self, data: DataDir) -> dict:
+        if not self.path:
+            return {}
+        path = Path(self.path).expanduser().resolve()
+        if not path.is_file():
+            raise FileNotFoundError(f"config features.path: {path} is not a file ({self.kind} features)")
+        return {"path": str(path)}
 
-def feature_words(vocab, feature_options: dict) -> np.ndarray:
-    """(feature_dim,) instruction-vocabulary id of each object-feature index's token (0 where the token is
-    not an instruction word, and for hashed features, whose indices stand for no single token)."""
-    words = np.zeros(feature_options["dim"], dtype=np.int64)
+
+def feature_words(vocab, feature_options: dict, dim: int | None = None) -> np.ndarray:
+    """(dim,) instruction-vocabulary id of each feature index's object token (0 where the token is not an
+    instruction word, for hashed features, whose indices stand for no single token, and for image features,
+    which follow the object features when a kind concatenates them). ``dim``: the store's whole size (default:
+    the object back-end's)."""
+    words = np.zeros(dim or feature_options["dim"], dtype=np.int64)
     for token, d in (feature_options.get("vocab") or {}).items():
         words[d] = vocab.stoi.get(token, 0)
     return words

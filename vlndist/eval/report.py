@@ -73,15 +73,18 @@ def eval_metrics(prefix: str, summary: dict) -> dict:
     return {f"{prefix}/{k}": summary.get(k) for k in metrics.SUMMARY_KEYS}
 
 
-def record_evaluation(run: Path, split: str, summary: dict, trajectories: dict, tracker, step: int) -> None:
+def record_evaluation(run: Path, split: str, summary: dict, trajectories: dict, tracker, step: int,
+                      key: str | None = None) -> None:
     """A final evaluation of a training run: RUN/eval/<split>/metrics.json and results.json, and its metrics
-    (``eval/<split>/<key>``) and metrics.json artifact through the run's tracker."""
+    (``<key>/<metric>``, ``key`` by default ``eval/<split>``) and metrics.json artifact (under ``key``) through
+    the run's tracker. ``run`` may be a phase's directory (``RUN/phases/NN-ALGO``)."""
+    key = key or f"eval/{split}"
     d = Path(run) / "eval" / split
     d.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(d / "metrics.json", json_summary(summary).encode())
     write_results(d / "results.json", trajectories)
-    tracker.log(eval_metrics(f"eval/{split}", summary), step)
-    tracker.artifact(d / "metrics.json", f"eval/{split}")
+    tracker.log(eval_metrics(key, summary), step)
+    tracker.artifact(d / "metrics.json", key)
 
 
 def protocol_tag(env: dict) -> str:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..data import DataDir
-from ..data.features import FeatureStore
+from ..data.features import open_features
 from ..env.batch import BatchEnv
 from ..env.config import EnvConfig
 from ..env.world import World
@@ -53,7 +53,7 @@ class Engine:
         self.info = dict(info or {})
         self.data = DataDir(data_dir)
         self.world = World.from_data(self.data, self.data.scan_names())
-        self.features = FeatureStore.open(self.data.root, "objects", **(meta.get("feature_options") or {}))
+        self.features = open_features(self.data.root, meta.get("feature_options"))
         if self.features.dim != policy.feature_dim:
             raise ValueError(f"features of {self.data.root} have dim {self.features.dim}, the policy expects "
                              f"{policy.feature_dim} (feature_options {meta.get('feature_options')})")
