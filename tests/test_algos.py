@@ -493,3 +493,22 @@ def test_on_track_labels_and_loss_against_hand_values():
     out["loss"].backward()
     sig = lambda z: 1 / (1 + math.exp(-z))  # noqa: E731
     close(logits.grad, [[(sig(2.0) - 1) / 2, 0.0, sig(-1.0) / 2]])
+
+
+def test_reinforce_reports_the_baselines_explained_variance():
+    import torch
+
+    from vlndist.algos.reinforce import REINFORCEConfig, discounted_returns, reinforce_loss
+
+    torch.manual_seed(0)
+    B, T, C = 4, 5, 3
+    logits, mask = torch.randn(B, T, C), torch.ones(B, T, C, dtype=torch.bool)
+    actions, rewards = torch.randint(0, C, (B, T)), torch.randn(B, T)
+    valid = torch.ones(B, T, dtype=torch.bool)
+    cfg = REINFORCEConfig(gamma=0.9)
+    returns = discounted_returns(rewards, valid, 0.9)
+    perfect = reinforce_loss(logits, mask, returns.clone(), actions, rewards, valid, cfg)
+    none = reinforce_loss(logits, mask, torch.zeros(B, T), actions, rewards, valid, cfg)
+    assert float(perfect["explained_variance"]) == pytest.approx(1.0) and float(perfect["advantage_std"]) < 1e-6
+    assert float(none["explained_variance"]) == pytest.approx(0.0, abs=1e-6)
+    assert float(none["advantage_std"]) == pytest.approx(float(returns.std(unbiased=False)), rel=1e-5)

@@ -91,7 +91,8 @@ def reinforce_loss(logits: torch.Tensor, mask: torch.Tensor, values: torch.Tenso
     Returns scalars: ``loss`` (the total, differentiable), ``policy``, ``value``, ``entropy`` (its terms,
     differentiable) and detached diagnostics ``mean_ratio`` (mean untruncated pi / mu), ``mean_rho``
     (mean truncated ratio, as used), ``clipped_fraction`` (share of valid steps with pi / mu > rho_bar),
-    ``mean_return``, ``mean_advantage`` (before normalisation)."""
+    ``mean_return``, ``mean_advantage`` and ``advantage_std`` (before normalisation), ``explained_variance``
+    (1 - Var(G - V) / Var(G) over the valid steps: the share of the returns' variance the baseline removes)."""
     lead = logits.shape[:-1]
     check_shapes(mask=(mask, logits.shape), values=(values, lead), actions=(actions, lead),
                  rewards=(rewards, lead), valid=(valid, lead), behaviour_logp=(behaviour_logp, lead))
@@ -100,7 +101,7 @@ def reinforce_loss(logits: torch.Tensor, mask: torch.Tensor, values: torch.Tenso
 
     # returns and advantages (no gradient: the baseline is detached in the policy term)
     returns = discounted_returns(rewards.detach().to(values.dtype), valid, config.gamma, bootstrap, values)
-    advantages = (returns - values.detach()).masked_fill(~valid, 0.0)
+    advantages = raw_advantages = (returns - values.detach()).masked_fill(~valid, 0.0)
     mean_advantage = masked_mean(advantages, valid)
     if config.normalize_advantages:
         std = masked_mean((advantages - mean_advantage) ** 2, valid).sqrt()
@@ -129,6 +130,10 @@ def reinforce_loss(logits: torch.Tensor, mask: torch.Tensor, values: torch.Tenso
             "clipped_fraction": (clipped & valid).sum().to(logp_a.dtype) / count(valid),
             "mean_return": masked_mean(returns, valid),
             "mean_advantage": mean_advantage,
+            "advantage_std": masked_mean((raw_advantages - mean_advantage) ** 2, valid).sqrt(),
+            # 1 - Var(G - V) / Var(G): how much of the returns' spread the baseline explains (0: none)
+            "explained_variance": 1.0 - masked_mean((raw_advantages - mean_advantage) ** 2, valid)
+            / masked_mean((returns - masked_mean(returns, valid)) ** 2, valid).clamp(min=1e-8),
         }
     return {"loss": loss, "policy": policy, "value": value, "entropy": entropy, **diagnostics}
 
