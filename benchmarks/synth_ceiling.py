@@ -6,10 +6,9 @@
 What limits any agent here is what the instructions say: each one leaves out some turns, landmarks and room
 changes at random (vlndist.data.synth.language). This script rebuilds the config's world exactly
 (`generate.build_one_house`, the same random streams) and, for every instruction of the split, records what it
-says (`realise(..., mentions)`). Two steps of the generator that it has no public function for are repeated
-here, :func:`episode_mentions` and :func:`route_weights`, and checked against the generator on every house
-(the instructions written to the world's annotations; the routes ``sample_routes`` draws), so a change of the
-generator stops this script instead of skewing its numbers. It then scores an agent that knows the generator:
+says (``route_instructions``, the generator's own function, checked against the instructions written to the
+world's annotations, so a world made by another generator stops this script instead of skewing its numbers).
+It then scores an agent that knows the generator:
 it reads the instruction perfectly (turn classes, room types and object names; the synonyms that two names
 share, such as "table", are resolved for it), perceives perfectly, and knows the route prior. For each
 candidate goal of the start (every goal the route sampler could have drawn, with its sampling weight as the
@@ -26,16 +25,14 @@ the model: it must be 0).
 
 from __future__ import annotations
 
-import copy
-import math
 import sys
 
 import numpy as np
 
 from vlndist.data import DataDir
-from vlndist.data.synth.generate import build_one_house, passed_landmarks
-from vlndist.data.synth.language import realise, route_events
-from vlndist.data.synth.routes import all_pairs, sample_routes
+from vlndist.data.synth.generate import build_one_house, passed_landmarks, route_instructions
+from vlndist.data.synth.language import route_events
+from vlndist.data.synth.routes import all_pairs, route_weights, sample_routes
 
 if __package__:
     from . import harness
@@ -43,57 +40,10 @@ else:  # python benchmarks/synth_ceiling.py: this folder, not the repository roo
     import harness
 
 SUCCESS_M = 3.0
-# the route sampler's weight of a route by its viewpoint count (vlndist/data/synth/routes.py); other counts
-# weigh 0.15; checked against sample_routes on every house (check_route_weights)
-COUNT_WEIGHT = {4: 0.08, 5: 0.3, 6: 0.32, 7: 0.3}
 
 
 class GeneratorMismatch(RuntimeError):
-    """This script's copy of a generator step no longer does what the generator does."""
-
-
-def episode_mentions(rng, house, route, shown, cfg, ids) -> tuple[float, list[str], list[list]]:
-    """The start heading, instructions and per-instruction mentions of ``route`` as the generator draws them
-    from the house's language stream ``rng`` (the same draws in the same order; the generator's own copy is
-    private): a heading, then instructions until ``instructions_per_path`` distinct ones."""
-    heading = round(float(rng.uniform(0.0, 2 * math.pi)), 3)
-    events = route_events(house, route.path, heading, passed_landmarks(house, route, shown), route.stop_object)
-    instructions: list[str] = []
-    mentions: list[list] = []
-    for _ in range(cfg.instructions_per_path * 10):
-        said: list = []
-        text = realise(rng, house, events, said)
-        if text not in instructions:
-            instructions.append(text)
-            mentions.append(said)
-        if len(instructions) == cfg.instructions_per_path:
-            break
-    while len(instructions) < cfg.instructions_per_path:  # a route with almost nothing to say
-        instructions.append(instructions[-1] + " ")
-        mentions.append(mentions[-1])
-    return heading, instructions, mentions
-
-
-def route_weights(house, candidates: list) -> np.ndarray:
-    """The route sampler's (unnormalised) weight of each candidate route: viewpoint counts evened out, routes
-    that leave the start room favoured."""
-    counts: dict[int, int] = {}
-    for r in candidates:
-        counts[r.viewpoints] = counts.get(r.viewpoints, 0) + 1
-    return np.array([COUNT_WEIGHT.get(r.viewpoints, 0.15) / counts[r.viewpoints]
-                     * (1.0 if house.vp_room[r.ends[0]] != house.vp_room[r.ends[1]] else 0.25) for r in candidates])
-
-
-def check_route_weights(rng, house, candidates: list, n: int, routes: list) -> None:
-    """``routes`` (what ``sample_routes`` drew from ``rng``, a copy of its state before) must be what
-    :func:`route_weights` draws."""
-    if not candidates or n <= 0:
-        return
-    w = route_weights(house, candidates)
-    pick = rng.choice(len(candidates), size=min(n, len(candidates)), replace=False, p=w / w.sum())
-    if [candidates[int(i)].ends for i in pick] != [r.ends for r in routes]:
-        raise GeneratorMismatch(f"{house.scan}: route_weights no longer gives sample_routes' draws: update "
-                                "COUNT_WEIGHT / route_weights from vlndist/data/synth/routes.py")
+    """The world's annotations are not what this generator makes."""
 
 
 def annotated(data: DataDir, split: str) -> dict:
@@ -195,24 +145,22 @@ def ceiling(config, split: str, grid: list, data: DataDir) -> dict:
         house = b.house
         n_routes = (cfg.train_paths_per_house + cfg.val_seen_paths_per_house if split == "val_seen"
                     else cfg.unseen_paths_per_house)
-        probe = copy.deepcopy(b.r_routes)
         routes = sample_routes(b.r_routes, house, b.candidates, n_routes)
-        check_route_weights(probe, house, b.candidates, n_routes, routes)
         if split == "val_seen":
             # a train house's language stream makes its train episodes first: replay them
             for r in routes[:cfg.train_paths_per_house]:
-                episode_mentions(b.r_language, house, r, b.shown, cfg, b.ids)
+                route_instructions(b.r_language, house, r, b.shown, cfg)
             routes = routes[cfg.train_paths_per_house:]
         dist, _ = all_pairs(house)
         by_start: dict[int, list] = {}
         for r, w in zip(b.candidates, route_weights(house, b.candidates)):
             by_start.setdefault(r.ends[0], []).append((r, w))
         for route in routes:
-            heading, texts, mentions = episode_mentions(b.r_language, house, route, b.shown, cfg, b.ids)
+            heading, texts, mentions = route_instructions(b.r_language, house, route, b.shown, cfg)
             key = (house.scan, b.ids[route.ends[0]], heading)
             if written.get(key) != [t.strip() for t in texts]:
-                raise GeneratorMismatch(f"{house.scan}: episode_mentions no longer makes the world's instructions "
-                                        f"for the episode at {key}: update it from vlndist/data/synth/generate.py")
+                raise GeneratorMismatch(f"{house.scan}: the generator does not make the world's instructions for the "
+                                        f"episode at {key}: was the world written by another version?")
             cands = by_start[route.ends[0]]
             goals = np.array([r.ends[1] for r, _ in cands])
             prior = np.array([w for _, w in cands])

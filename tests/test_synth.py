@@ -200,7 +200,7 @@ def _mentions(m: tuple, e: tuple) -> bool:
 def test_a_rebuilt_house_says_the_same_instructions_and_reports_what_they_mention(small):
     """build_one_house rebuilds a house exactly as the generator made it (benchmarks/synth_ceiling.py relies
     on it), and the mentions of each instruction are its events, in order, ending with the stop."""
-    from vlndist.data.synth.generate import _episode, build_one_house, passed_landmarks
+    from vlndist.data.synth.generate import build_one_house, passed_landmarks, route_instructions
     from vlndist.data.synth.language import route_events
     from vlndist.data.synth.routes import sample_routes
 
@@ -211,9 +211,9 @@ def test_a_rebuilt_house_says_the_same_instructions_and_reports_what_they_mentio
     assert len(written) == len(routes) > 0
     kinds = set()
     for ep, route in zip(written, routes):
-        mentions: list = []
-        again, _ = _episode(b.r_language, b.house, route, b.shown, SMALL, 0, b.ids, mentions)
-        assert again["instructions"] == ep["instructions"] and again["path"] == ep["path"]
+        heading, instructions, mentions = route_instructions(b.r_language, b.house, route, b.shown, SMALL)
+        assert instructions == ep["instructions"] and heading == ep["heading"]
+        assert [b.ids[v] for v in route.path] == ep["path"]
         events = route_events(b.house, route.path, ep["heading"], passed_landmarks(b.house, route, b.shown),
                               route.stop_object)
         assert len(mentions) == SMALL.instructions_per_path

@@ -83,27 +83,32 @@ def passed_landmarks(house: House, route, shown) -> list[int | None]:
                      for v in route.path[1:-1]] + [None]
 
 
-def _episode(rng, house: House, route, shown, cfg: SynthConfig, path_id: int, ids: list[str],
-             mentions: list | None = None):
-    """One R2R episode of ``route``; with ``mentions`` (a list), what each instruction says is appended
-    (see :func:`realise`)."""
+def route_instructions(rng, house: House, route, shown, cfg: SynthConfig) -> tuple[float, list[str], list[list]]:
+    """The start heading, the instructions and what each one mentions (:func:`realise`) of ``route``, drawn
+    from the house's language stream ``rng``: a heading, then instructions until ``instructions_per_path``
+    distinct ones."""
     heading = round(float(rng.uniform(0.0, 2 * math.pi)), 3)
-    path = route.path
-    events = route_events(house, path, heading, passed_landmarks(house, route, shown), route.stop_object)
+    events = route_events(house, route.path, heading, passed_landmarks(house, route, shown), route.stop_object)
     instructions: list[str] = []
+    mentions: list[list] = []
     for _ in range(cfg.instructions_per_path * 10):
         said: list = []
         text = realise(rng, house, events, said)
         if text not in instructions:
             instructions.append(text)
-            if mentions is not None:
-                mentions.append(said)
+            mentions.append(said)
         if len(instructions) == cfg.instructions_per_path:
             break
     while len(instructions) < cfg.instructions_per_path:   # a route with almost nothing to say
         instructions.append(instructions[-1] + " ")
-        if mentions is not None:
-            mentions.append(mentions[-1])
+        mentions.append(mentions[-1])
+    return heading, instructions, mentions
+
+
+def _episode(rng, house: House, route, shown, cfg: SynthConfig, path_id: int, ids: list[str]):
+    """One R2R episode of ``route`` and its metadata."""
+    heading, instructions, _ = route_instructions(rng, house, route, shown, cfg)
+    path = route.path
     ep = {"distance": round(route.length, 2), "scan": house.scan, "path_id": path_id,
           "path": [ids[v] for v in path], "heading": heading, "instructions": instructions}
     meta = {"scan": house.scan, "start_room": house.vp_room[path[0]],

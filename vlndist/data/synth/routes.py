@@ -74,10 +74,10 @@ def candidate_routes(house: House, stop_landmarks: list[int | None], cfg) -> lis
             for s, t in zip(*np.nonzero(ok))]
 
 
-def sample_routes(rng, house: House, candidates: list[Route], n: int) -> list[Route]:
-    """``n`` distinct routes (fewer if the house has fewer candidates)."""
-    if not candidates or n <= 0:
-        return []
+def route_weights(house: House, candidates: list[Route]) -> np.ndarray:
+    """The sampler's (unnormalised) weight of each candidate route: viewpoint counts evened out (a count's
+    share of ``_COUNT_WEIGHT``, other counts 0.15, split among its routes), routes that leave the start room
+    favoured four to one."""
     counts: dict[int, int] = {}
     for r in candidates:
         counts[r.viewpoints] = counts.get(r.viewpoints, 0) + 1
@@ -85,6 +85,14 @@ def sample_routes(rng, house: House, candidates: list[Route], n: int) -> list[Ro
     for k, r in enumerate(candidates):
         leaves = house.vp_room[r.ends[0]] != house.vp_room[r.ends[1]]
         w[k] = _COUNT_WEIGHT.get(r.viewpoints, 0.15) / counts[r.viewpoints] * (1.0 if leaves else 0.25)
+    return w
+
+
+def sample_routes(rng, house: House, candidates: list[Route], n: int) -> list[Route]:
+    """``n`` distinct routes (fewer if the house has fewer candidates), drawn by :func:`route_weights`."""
+    if not candidates or n <= 0:
+        return []
+    w = route_weights(house, candidates)
     n = min(n, len(candidates))
     pick = rng.choice(len(candidates), size=n, replace=False, p=w / w.sum())
     return [candidates[int(i)] for i in pick]
