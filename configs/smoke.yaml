@@ -17,5 +17,5 @@ phases:
   - {algo: dagger, updates: 3}
   - {algo: reinforce, updates: 3}
 eval_every: 6
-time_budget_s: 120
+time_budget_s: 0  # stopped by its update count, on any machine
 seed: 0

@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # a handful of updates of each on-policy algorithm, small actors so that 2 workers + 1 evaluator fit 2 CPUs
 SMALL = ["phases=[{algo: bc, updates: 4}, {algo: dagger, updates: 3}, {algo: reinforce, updates: 4}]",
          "eval_every=100", "checkpoint_every=5", "worker_cpus=0.5", "evaluator_cpus=0.5", "torch_threads=1",
-         "eval_splits=[val_seen]", "time_budget_s=60"]
+         "eval_splits=[val_seen]", "time_budget_s=0"]  # fixed schedules: they end by update count on any machine
 
 
 def mlflow_run(run_dir: Path, name: str = "smoke"):
@@ -47,7 +47,7 @@ def test_short_ray_run_logs_to_mlflow(local_ray, tmp_path):
     config = load_config(ROOT / "configs" / "smoke.yaml", SMALL + ["max_policy_lag=0"])
     t = time.time()
     results = train_distributed(config, out, quiet=True)
-    assert time.time() - t < 90
+    assert time.time() - t < 300  # it ends (about 40 s on two idle cores; the bound leaves room for a loaded machine)
     assert results["val_seen"]["n"] == 384 and 0.0 <= results["val_seen"]["sr"] <= 1.0
     client, run = mlflow_run(out)
     assert run.info.status == "FINISHED"
