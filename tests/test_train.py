@@ -451,11 +451,12 @@ def test_the_final_table_evaluates_the_selected_average_not_the_latest(tmp_path,
         "eval_limit=8", "eval_splits=[val_seen]"])
     run = tmp_path / "sel"
     train(config, run, quiet=True)
-    assert len(calls) == 4  # selections at updates 2, 4, 6, then the final val_seen table
+    assert len(calls) == 5  # selections at updates 2, 4, 6, the phase's end (6), then the final val_seen table
     saved = load_file(str(run / "policy" / "weights.safetensors"))
     assert all(torch.equal(saved[k], calls[0][k]) for k in saved)
-    assert all(torch.equal(calls[3][k], calls[0][k]) for k in saved)
+    assert all(torch.equal(calls[4][k], calls[0][k]) for k in saved)
     assert any(not torch.equal(calls[2][k], calls[0][k]) for k in saved)  # the average did move on
+    assert all(torch.equal(calls[3][k], calls[2][k]) for k in saved)  # the phase is kept as it ended
 
 
 def test_cosine_learning_rate_schedule_runs_from_the_phases_rate_to_zero():
