@@ -27,7 +27,7 @@ result whose config is unchanged is reused, so an interrupted benchmark resumes 
 one runs in parts (``--only``); variants whose config equals another's share its cache (Table 3's Tree-nDTW
 row is Table 2's full model). The tables (``DIR/TABLES.md``, also printed) are built from whatever is cached:
 mean ± standard deviation over seeds, the seed count, the papers' own numbers beside them, the wall time per
-variant, and the issue's two checks (tree beats baseline by more than the sum of the standard deviations;
+variant, and two checks of the tree paper's claims (tree beats baseline by more than the sum of the standard deviations;
 the tree model's SR drop under 2 forced errors is at most half the baseline's).
 
 ``--quick``: the CI-sized version: smoke-sized models on a tiny synthetic world with a few updates (a few
@@ -71,10 +71,9 @@ FULL_BASES = {
     # and the saved policy on an average of the weights, weight_average 0.998), then REINFORCE at lr 1e-4 so
     # the reward matters (Table 3), with fixed update counts instead of a time budget. docs/RESULTS.md keeps
     # the earlier protocols' tables: the "clean-BC protocol" (beta0 1, gold paths only, then 1,000 REINFORCE
-    # updates; sixth to ninth sessions) and the "lr 1e-3 protocol" (this one at lr 1e-3 with no weight
-    # average; eleventh and twelfth sessions)
-    # on the world these tables were measured on (the quickstart's before it set doorway_sight_m, seventeenth
-    # session), so the committed tables stay reproducible
+    # updates) and the "lr 1e-3 protocol" (this one at lr 1e-3 with no weight average)
+    # on the world these tables were measured on (the quickstart's world without doorway_sight_m), so the
+    # committed tables stay reproducible
     "tree": ("configs/quickstart.yaml", ["synthetic={train_houses: 64, val_seen_paths_per_house: 2}",
                                          "time_budget_s=0", "eval_every=200", "checkpoint_every=100000",
                                          "lr=0.002", "weight_average=0.998",
@@ -118,7 +117,7 @@ SEQ, PANO, TREE_SPACE = "model_config.history=sequence", "env.action_space=panor
 # angle_frame "node"): the tree paper's "Tree-based Action Space" records each new node's "relative position
 # with the parent node", and its candidates leave from several nodes. The panoramic rows keep R2R's
 # agent-relative headings, the baseline's better frame (0.432 against 0.380 in the node frame over five seeds,
-# fifteenth session, docs/RESULTS.md)
+# docs/RESULTS.md)
 TREE_ACTION = (TREE_SPACE, "model_config.angle_frame=node")
 COMBINED, TNDTW = "env.reward=combined", "env.reward=tree_ndtw"
 
@@ -373,7 +372,7 @@ def build_tables(cached: dict[str, list[dict]], vs: list[Variant], quick: bool) 
                      f"{pb[0]:.3f} / {pb[1]:.3f} | {len(recs)} |")
     lines.append("")
 
-    # the issue's two checks
+    # two checks of the tree paper's claims
     lines += ["## Checks", ""]
     full, base = metric("t2_all", "val_unseen", "sr"), metric("t2_baseline", "val_unseen", "sr")
     if full and base:

@@ -312,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     target = {(r[0], r[1], r[2]): r for r in rows}
     pan, tree = target.get(("panoramic", "distance", 64)), target.get(("tree", "distance", 64))
     if pan and tree:
-        print("\nissue targets (B=64, distance reward, one core; best runs):")
+        print("\ntargets (B=64, distance reward, one core; best runs):")
         def verdict(ok):
             return "met" if ok else "NOT met"
         print(f"- panoramic >= 300,000 steps/s: {fmt_rate(pan[3])} -> {verdict(pan[3] >= 3e5)}")

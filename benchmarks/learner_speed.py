@@ -6,9 +6,9 @@ re-evaluation in size groups beside the same in one group and beside the padded 
 
 The learner re-evaluates a batch of stored episodes in one forward. A batch is padded to its longest
 episode; the packed forward (``TreeTransformer.evaluate``) computes only the valid (episode, step) rows and
-draws feature dropout only for non-zero features, the padded one (the sixth session's predecessor,
-reproduced here) computed every row of the (B, T) batch and ran ``F.dropout`` on the whole feature tensors.
-Since the thirteenth session the packed forward also sorts its rows by size into ``EVAL_GROUPS`` groups, each
+draws feature dropout only for non-zero features, the padded one (the forward it replaced, reproduced
+here) computed every row of the (B, T) batch and ran ``F.dropout`` on the whole feature tensors.
+The packed forward also sorts its rows by size into ``EVAL_GROUPS`` groups, each
 trimmed to its own widest tree, candidate set and history (``StepInputs.trim``); "one group" is the packed
 forward without that. For each algorithm the same episodes (the config's BC demonstrations, noise included,
 for BC; episodes sampled from the initial policy for REINFORCE) are updated on with the three forwards in

@@ -1,5 +1,5 @@
 """Collection throughput of rollout workers: local mode, Ray with 1 and 2 workers, the learner beside them,
-and RLlib PPO as the peer (issue 6, "Must show").
+and RLlib PPO as the peer.
 
     python -m benchmarks.rollout_scaling [--rounds 3] [--fragments 25] [--warmup 2] [--learner-seconds 15]
                                          [--rllib auto|yes|no] [--rllib-steps 1000] [--quick]

@@ -1,4 +1,4 @@
-"""Closed-loop HTTP load on the policy server's ``POST /v1/act`` (issue 7): latency and throughput of the
+"""Closed-loop HTTP load on the policy server's ``POST /v1/act``: latency and throughput of the
 uvicorn server and of Ray Serve, each with dynamic batching on and off, at several concurrencies.
 
     python -m benchmarks.serve_load [--requests 1500] [--duration 10] [--concurrency 1 8 32]

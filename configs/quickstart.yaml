@@ -2,21 +2,14 @@
 # behaviour cloning on noise-injected demonstrations for the whole time budget (beta0 0.6: two in five of the
 # teacher's moves replaced by a random other move, every step labelled by the teacher, so the policy is shown how
 # to get back; DART). Evaluation, selection and the saved policy use an average of the weights (weight_average
-# 0.998), which allows lr 2e-3: twelfth session, one thread beside another run, val_unseen 0.517 / 0.517 for
-# seeds 0 / 1 against 0.481 / 0.477 for the previous config (lr 1e-3, no average) on the same day; end to end
-# on the idle 2-core machine, thirteenth session, 2,602 updates: val_seen 0.589 / val_unseen 0.550 (twelfth:
-# 2,212 updates, 0.568 / 0.560; docs/RESULTS.md). The world
-# has 64 training houses (the default world's 16 are too few for the policy to generalise). Object features
-# share the instruction words' embeddings.
-# Seventeenth session: a viewpoint sees into the next room through a doorway of its room along a line of sight,
-# up to 12 m (doorway_sight_m; docs/SYNTHETIC_WORLD.md). Without it an exit is invisible from more than 2.5 m
-# away, and the policy guessed exits it could not see (train SR 0.82 against 0.60 on new paths of the same
-# houses): one thread beside another run, val_unseen 0.608 (12 m) and 0.588 / 0.571 (8 m, seeds 0 / 1) against
-# 0.552 / 0.537 / 0.544 without (docs/RESULTS.md). The same houses, graphs and instructions as before.
-# Eighteenth session: the held-out splits have R2R's sizes, 11 val_unseen and 18 test houses (R2R: 11 and 18
-# scans; 61 train). With 4 the val_unseen mean was a draw of four houses, each between 0.48 and 0.82 SR for one
-# policy (120 instructions a house: standard deviation 0.09, so 0.045 on a 4-house mean). The first 4 are the old
-# val_unseen; train and val_seen are unchanged (docs/RESULTS.md, "Four houses were too few to measure").
+# 0.998), which allows lr 2e-3 (val_unseen 0.517 / 0.517 for seeds 0 / 1 against 0.481 / 0.477 at lr 1e-3 without
+# the average, measured side by side; docs/RESULTS.md). The world has 64 training houses (the default world's 16
+# are too few for the policy to generalise), and a viewpoint sees into the next room through a doorway of its room
+# along a line of sight, up to 12 m (doorway_sight_m; docs/SYNTHETIC_WORLD.md): without it an exit is invisible
+# from more than 2.5 m away and the policy guessed exits it could not see (val_unseen 0.608 with 12 m against
+# 0.552 without). The held-out splits have R2R's sizes, 11 val_unseen and 18 test houses: a house's SR varies by
+# about 0.09 for one policy, so a mean over few houses measures little (docs/RESULTS.md, "Four houses were too
+# few to measure"). Object features share the instruction words' embeddings.
 name: quickstart
 data: synthetic
 synthetic_seed: 0

@@ -9,7 +9,7 @@ select_split: val_seen_rest
 eval_splits: [val_seen_rest, dev_unseen]
 env: {action_space: tree, tree_k: 5, reward: tree_ndtw, max_steps: 15}
 model: tree_transformer
-# two language layers (one until the eighth session): the instruction is encoded once per episode, so the
+# two language layers: the instruction is encoded once per episode, so the
 # second layer costs little. Two seeds: dev_unseen SR 0.415 / 0.420 (0.414 with one layer), language-ablated
 # 0.251 / 0.253 (0.275 with one layer; docs/RESULTS.md)
 model_config: {hidden: 64, heads: 4, language_layers: 2, cross_layers: 2, ffn: 128, feature_dropout: 0.2,

@@ -1,7 +1,7 @@
 # DAgger with AVAST (the VRNN tracker, ELBO as an auxiliary loss) in the panoramic space, on the quickstart's world:
 # 2,000 updates of noise-injected BC (beta0 0.8: in the panoramic space a wrong move is undone by walking back, and
 # at 0.6 the paths got 26 m long), then 1,000 DAgger updates whose rollouts follow the teacher with probability
-# falling from 0.5 to 0, labelled by the DAgger oracle, trained on the aggregated dataset. Tenth session, one
+# falling from 0.5 to 0, labelled by the DAgger oracle, trained on the aggregated dataset. Measured at one
 # thread beside another run: 655 s, val_unseen SR 0.452 / val_seen 0.456, the policy selected at DAgger update
 # 2,750; the selection SR rose from 0.427 after BC to 0.521 during DAgger (docs/RESULTS.md).
 name: synthetic_avast_dagger

@@ -2,7 +2,7 @@
 # an auxiliary loss) in the panoramic space, on the quickstart's world: 2,000 updates of noise-injected BC (beta0
 # 0.8, as configs/synthetic_avast_dagger.yaml), then SAC-discrete at a tenth of the BC rate with an imitation term
 # (il_weight 0.5), its target critics started from the BC policy, the Q heads trained alone for the first 100
-# updates, and a small temperature (alpha 0.01 at the start, target entropy 0.2 log |A(s)|). Eleventh session, one
+# updates, and a small temperature (alpha 0.01 at the start, target entropy 0.2 log |A(s)|). Measured at one
 # thread beside another run: val_unseen SR 0.400, the final SAC policy (update 3,504) kept; the selection SR went
 # from 0.427 after BC to 0.443-0.458 in the SAC phase; seed 1: 0.446. Without the imitation term SAC lowered it
 # (docs/RESULTS.md).

@@ -1,7 +1,7 @@
 # DAgger with the Tree-Transformer in the tree action space, on the quickstart's world and model: 800 updates of
 # noise-injected BC (beta0 0.6, as the quickstart), then 400 DAgger updates whose rollouts follow the teacher with
 # probability falling from 0.5 to 0, every visited state labelled by the DAgger oracle, trained on the aggregated
-# dataset. Tenth session, one thread beside another run: 722 s, val_unseen SR 0.438 / val_seen 0.464, the policy
+# dataset. Measured at one thread beside another run: 722 s, val_unseen SR 0.438 / val_seen 0.464, the policy
 # selected at the last DAgger update; the selection SR rose from 0.385 after BC to 0.484 during DAgger
 # (docs/RESULTS.md).
 name: synthetic_tree_dagger

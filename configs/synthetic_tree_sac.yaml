@@ -3,7 +3,7 @@
 # at a tenth of the BC rate with an imitation term (il_weight 0.5: the cross-entropy to the oracle's labels along
 # the sampled paths, the IL + RL mixture). The SAC phase starts its target critics from the BC policy, trains the
 # Q heads alone for its first 100 updates (critic_warmup) and keeps the temperature small (alpha 0.01 at the start,
-# target entropy 0.2 log |A(s)|). Eleventh session, one thread beside another run: val_unseen SR 0.454, the policy
+# target entropy 0.2 log |A(s)|). Measured at one thread beside another run: val_unseen SR 0.454, the policy
 # of SAC update 1,485 kept (selection SR 0.411 after BC, 0.474 at 1,400); seed 1: 0.527. Without the imitation term, SAC lowered
 # the BC policy's SR in every variant tried (docs/RESULTS.md).
 name: synthetic_tree_sac

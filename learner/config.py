@@ -46,7 +46,7 @@ class Phase:
     lr_schedule: str = "constant"
     # reinforce / sac: weight of an imitation term added to the loss, the cross-entropy to the oracle's labels
     # along the sampled paths: the "combination of Imitation Learning and Reinforcement Learning" that most R2R
-    # agents train with (shared/papers/r2r-external-memory-contrastive-dagger.txt section 3.3, citing EnvDrop,
+    # agents train with (the report "11-777 Vision Language Navigation R2R" (external memory, contrastive alignment, DAgger) section 3.3, citing EnvDrop,
     # Tan et al. 2019, whose loss is L_RL + il_weight L_IL); 0: pure RL
     il_weight: float = 0.0
     # sac: the phase's first N updates step the twin Q heads alone (the shared encoder, the actor and the

@@ -78,23 +78,26 @@ def run_training(config: TrainConfig, setup: RunSetup, transport: Transport, tra
         source.restart(step)
     publisher.publish(learner.version, learner.weights())
 
+    best_step, kept = None, (None, {})  # the update the best weights are from; the last kept phase's evaluations
+
     def select(summary: dict) -> None:
-        nonlocal best, best_sr
+        nonlocal best, best_sr, best_step
         if summary["sr"] > best_sr:
-            best_sr, best = summary["sr"], learner.eval_weights()
+            best_sr, best, best_step = summary["sr"], learner.eval_weights(), step
             learner.eval_policy.save(run / "policy", setup.vocab, {"feature_options": setup.feature_options,
                                                                    "env": config.env, "update": step})
 
     def keep_phase(k: int, phase) -> None:
         """RUN/phases/NN-ALGO/: the policy as phase k leaves it (the evaluated weights) and its evaluations."""
+        nonlocal kept
         d = run / "phases" / f"{k + 1:02d}-{phase.algo}"
         weights = learner.eval_weights()
         learner.eval_policy.save(d / "policy", setup.vocab, {"feature_options": setup.feature_options,
                                                              "env": config.env, "update": step, "phase": k + 1})
         atomic_write_bytes(d / "config.yaml", (run / "config.yaml").read_bytes())
-        figures = []
+        figures, kept = [], (step, {})
         for split in config.eval_splits:
-            summary, trajectories = evaluator.evaluate(split, learner.version, weights)
+            summary, trajectories = kept[1][split] = evaluator.evaluate(split, learner.version, weights)
             record_evaluation(d, split, summary, trajectories, tracker, step, key=f"phases/{d.name}/{split}")
             figures.append(f"{split} SR {summary['sr']:.3f}")
         say(f"[{time.time() - t0:6.0f}s] phase {k + 1} ({phase.algo}) ends at update {step}: {', '.join(figures)}")
@@ -165,8 +168,10 @@ def run_training(config: TrainConfig, setup: RunSetup, transport: Transport, tra
             select(summary)
         learner.eval_policy.load_state_dict(best)  # the final tables evaluate the selected weights
         results = {}
+        # the selected weights are the last kept phase's when both are of one update: their tables are those
+        same = kept[1] if best_step is not None and best_step == kept[0] else {}
         for split in config.eval_splits:
-            summary, trajectories = evaluator.evaluate(split, learner.version, best)
+            summary, trajectories = same.get(split) or evaluator.evaluate(split, learner.version, best)
             results[split] = summary
             record_evaluation(run, split, summary, trajectories, tracker, step)
         tracker.log({**{c: 0 for c in COUNTERS}, **transport.counters()}, step)

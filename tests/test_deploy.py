@@ -142,8 +142,7 @@ def test_serve_yaml_parses_as_a_serve_config():
     from ray.serve.schema import ServeDeploySchema
 
     path = DEPLOY / "serve.yaml"
-    if not path.is_file():
-        pytest.skip("deploy/serve.yaml not written yet (the serving issue)")
+    assert path.is_file(), "deploy/serve.yaml is missing"
     schema = ServeDeploySchema.model_validate(load(path))
     assert all(a.import_path for a in schema.applications)
 

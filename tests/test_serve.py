@@ -1,4 +1,4 @@
-"""The policy inference HTTP endpoint (issue 7) through real servers: uvicorn on a loopback port (in a
+"""The policy inference HTTP endpoint through real servers: uvicorn on a loopback port (in a
 thread) and Ray Serve with a local Ray started from deploy/serve.yaml (slow)."""
 
 from __future__ import annotations

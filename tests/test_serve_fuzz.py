@@ -1,4 +1,4 @@
-"""Property-based fuzz of the HTTP API (issue 7, "Must show": a property-based fuzz, no 5xx, the server alive
+"""Property-based fuzz of the HTTP API (no 5xx from any input, the server alive
 afterwards), with hypothesis, against a real uvicorn server on a loopback port (the module fixture of
 tests/test_serve.py, imported: same app, token and state secret).
 

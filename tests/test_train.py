@@ -549,3 +549,29 @@ def test_the_on_track_loss_labels_each_decision_by_its_distance_to_the_gold_path
     # without the weight there is no head and no term
     plain, records = _learner_on("cpu", default_world, {**mc, "on_track_weight": 0.0}, mode="sample")
     assert plain.policy.track_head is None and "train/on_track_loss" not in plain.update(records, "bc")
+
+
+def test_the_final_table_reuses_the_phase_evaluation_when_the_selected_weights_are_the_last(tmp_path, monkeypatch):
+    """When the selection picks the weights of the update the last phase ends at, the final tables are that
+    phase's evaluations (the same weights), not evaluated again."""
+    import json
+
+    import learner.local as local
+
+    calls = []
+    real = local.evaluate_split
+
+    def fake(worker, limit=0):  # the selections score 0.1, 0.2, 0.3: the last is the best
+        calls.append(limit)
+        summary, traj = real(worker, limit)
+        return {**summary, "sr": 0.1 * len(calls)} if len(calls) <= 3 else summary, traj
+
+    monkeypatch.setattr(local, "evaluate_split", fake)
+    config = load_config(ROOT / "configs" / "smoke.yaml", [
+        "time_budget_s=0", "phases=[{algo: bc, updates: 6}]", "eval_every=2", "eval_limit=8",
+        "eval_splits=[val_seen]"])
+    run = tmp_path / "reuse"
+    results = train(config, run, quiet=True)
+    assert calls == [8, 8, 8, 0]  # three selections, the phase's end on all of val_seen, and nothing more
+    phase = json.loads((run / "phases" / "01-bc" / "eval" / "val_seen" / "metrics.json").read_text())
+    assert results["val_seen"]["sr"] == phase["sr"] and results["val_seen"]["n"] == phase["n"] == 384

@@ -1,6 +1,6 @@
 """Behaviour cloning with the teacher's actions.
 
-AVAST paper (``shared/papers/avast-variational-state-tracker.txt``), Algorithm 1 (pre-training the state
+AVAST paper ("AVAST: Attentive Variational State Tracker in a Reinforced Navigator"), Algorithm 1 (pre-training the state
 tracker with a Seq2Seq agent) and Eq. 12: maximise ``J_pi = E_{(o_t, a*_t) ~ D}[pi(a*_t | [s^u_t; s^tau_t])]``,
 which we train, as usual, as its log-likelihood: the mean cross-entropy over valid steps
 

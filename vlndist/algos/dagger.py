@@ -1,6 +1,6 @@
 """DAgger: dataset aggregation (Ross, Gordon & Bagnell 2011, "A Reduction of Imitation Learning and
 Structured Prediction to No-Regret Online Learning", Algorithm 3.1), as applied to R2R in
-``shared/papers/r2r-external-memory-contrastive-dagger.txt`` sections 3.3 and 5.4.
+the report "11-777 Vision Language Navigation R2R" (external memory, contrastive alignment, DAgger) sections 3.3 and 5.4.
 
 Iteration i of Ross et al.:
 

@@ -1,4 +1,4 @@
-"""The AVAST ELBO as an auxiliary loss (AVAST paper, ``shared/papers/avast-variational-state-tracker.txt``,
+"""The AVAST ELBO as an auxiliary loss (AVAST paper, "AVAST: Attentive Variational State Tracker in a Reinforced Navigator",
 Eq. 16; Algorithm 1 updates the tracker with Eqs. 14 and 16 together):
 
     J_ELBO = E_q [ sum_t ln p(o_t | s^tau_<=t, o_<t) - KL(q(s^tau_t | o_<=t, s^tau_<t) || p(s^tau_t | o_<t, s^tau_<t)) ]

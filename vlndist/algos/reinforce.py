@@ -1,6 +1,6 @@
 """REINFORCE with a learned baseline and an entropy bonus (Williams 1992, "Simple statistical
 gradient-following algorithms for connectionist reinforcement learning", the REINFORCE-with-baseline
-estimator; the fine-tuning stage of the AVAST paper, ``shared/papers/avast-variational-state-tracker.txt``
+estimator; the fine-tuning stage of the AVAST paper, "AVAST: Attentive Variational State Tracker in a Reinforced Navigator"
 section 5 / Fig. 1(b)), made tolerant of slightly stale episodes by truncated importance weights.
 
 For stored episodes (B, T) with rewards ``r_t`` (the AVAST reward, Eq. 19, or any other):

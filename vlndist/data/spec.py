@@ -84,10 +84,10 @@ class FeatureSpec:
         way), room_prefix and weighting only where they differ from the defaults, so older policies read the
         same."""
         if "objects" not in self.kind:
-            return {"kind": self.kind, **self._image_path(data)}
+            return {"kind": self.kind, **self._image_path()}
         options = {"dim": self.dim}
         if self.kind != "objects":
-            options.update(kind=self.kind, **self._image_path(data))
+            options.update(kind=self.kind, **self._image_path())
         if self.room_prefix != "token":
             options["room_prefix"] = self.room_prefix
         if self.weighting != "area":
@@ -97,7 +97,7 @@ class FeatureSpec:
             options["vocab"] = object_vocabulary(data.root / "objects", scans, self.dim, self.room_prefix)
         return options
 
-    def _image_path(self, data: DataDir) -> dict:
+    def _image_path(self) -> dict:
         if not self.path:
             return {}
         path = Path(self.path).expanduser().resolve()

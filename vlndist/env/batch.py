@@ -1,6 +1,6 @@
 """BatchEnv: B navigation episodes stepped at once over the data layer's arrays (the rollout fast path).
 
-Implements the tree paper (``../shared/papers/tree-structured-trajectory-encoding.txt``):
+Implements the tree paper ("Tree-Structured Trajectory Encoding for Vision-and-Language Navigation", Zhou and Mu):
 - section "Tree-Structured Trajectory": every slot keeps its trajectory tree as arrays (parent, depth,
   viewpoint, recency, ancestor sets); a move to the viewpoint of the pointer's parent or of one of its
   children only moves the pointer, any other move grows a new child. Same rules as
@@ -13,7 +13,7 @@ Implements the tree paper (``../shared/papers/tree-structured-trajectory-encodin
 - section "Tree-nDTW Reward", Eq. 1: the ``tree_ndtw`` reward on the current pursuing path (root to
   pointer), kept incrementally as one DTW row per tree node; ``ndtw`` uses one row for the full trajectory.
 
-Where the paper leaves details open this follows the env issue: candidates are padded to
+Where the paper leaves details open: candidates are padded to
 ``max_candidates`` and, when more exist, those from the least recent via-node are dropped (counted in
 ``dropped_candidates``); when the decision budget is spent without STOP the episode is *truncated*: it ends
 where the agent stands (scored as if it stopped there), its last step's reward is the move's reward alone,

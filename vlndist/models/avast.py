@@ -1,6 +1,6 @@
 """AST / AVAST: the attentive (variational) state tracker and its navigator.
 
-Paper: ``../shared/papers/avast-variational-state-tracker.txt``, section 4 (equation numbers below refer
+Paper: "AVAST: Attentive Variational State Tracker in a Reinforced Navigator", section 4 (equation numbers below refer
 to it). One step of :meth:`AVAST.act`:
 
 1. Eq. 2, vision: cross-attention over the 36 views ``v_i = [feature_i; orientation_i]`` (orientation:

@@ -1,4 +1,4 @@
-"""Tree-Transformer policy (tree paper, ``../shared/papers/tree-structured-trajectory-encoding.txt``,
+"""Tree-Transformer policy (tree paper, "Tree-Structured Trajectory Encoding for Vision-and-Language Navigation", Zhou and Mu,
 sections "Tree-Transformer" and "The Holistic Agent").
 
 A cross-modal transformer in the LXMERT style (Tan and Bansal 2019): the instruction is encoded once per

@@ -1,4 +1,4 @@
-"""Policy inference over HTTP (issue 7): one FastAPI app (:mod:`vlndist.serve.app`) run by uvicorn in one
+"""Policy inference over HTTP: one FastAPI app (:mod:`vlndist.serve.app`) run by uvicorn in one
 process (:mod:`vlndist.serve.cli`) or by Ray Serve (:mod:`vlndist.serve.ray_app`).
 
 - :mod:`.engine`: the loaded policy, graph and features, composing :mod:`.batch_forward` (a batch of

@@ -1,4 +1,4 @@
-"""The FastAPI application (issue 7): ``POST /v1/navigate``, ``POST /v1/act``, ``GET /healthz``,
+"""The FastAPI application: ``POST /v1/navigate``, ``POST /v1/act``, ``GET /healthz``,
 ``GET /v1/model``, ``GET /metrics`` and the OpenAPI schema (``/openapi.json``, ``/docs``).
 
 One app, two runners: uvicorn in one process (decisions batched by :class:`MicroBatcher`) and Ray Serve

@@ -1,4 +1,4 @@
-"""The in-process dynamic batcher of the uvicorn server (issue 7, "Dynamic batching"): concurrent
+"""The in-process dynamic batcher of the uvicorn server (Dynamic batching): concurrent
 ``/v1/act`` calls and the steps of concurrent ``/v1/navigate`` episodes each submit one decision; a worker
 task gathers what is queued (up to ``max_batch_size``, waiting at most ``max_wait_s`` after the first
 decision for more) and runs them as one policy forward on a single worker thread, so the event loop keeps

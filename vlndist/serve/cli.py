@@ -1,4 +1,4 @@
-"""``vlndist serve``: the HTTP app in one process under uvicorn (issue 7). Wired into :mod:`vlndist.cli`
+"""``vlndist serve``: the HTTP app in one process under uvicorn. Wired into :mod:`vlndist.cli`
 with ``add_serve_parser(subparsers)``; ``run_serve(args)`` is the command."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Prometheus text exposition (format 0.0.4), written here without a client library (issue 7, ``/metrics``):
+"""Prometheus text exposition (format 0.0.4), written here without a client library (``/metrics``):
 
 - ``vlndist_requests_total{endpoint, status}``: answered requests;
 - ``vlndist_request_seconds{endpoint}``: latency histogram;

@@ -1,4 +1,4 @@
-"""The same app under Ray Serve (issue 7): a deployment whose replicas each load the engine and answer
+"""The same app under Ray Serve: a deployment whose replicas each load the engine and answer
 through ``serve.ingress`` (the app is built per replica by ``__serve_build_asgi_app__``), with decisions
 batched by ``@serve.batch``.
 

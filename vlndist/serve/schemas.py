@@ -1,5 +1,5 @@
 """Request and response bodies of the API (pydantic), and the translation of a validation failure into a
-422 that names the field (issue 7, "Bad input and security").
+422 that names the field (Bad input and security).
 
 Bodies arrive as JSON or msgpack and are parsed by :func:`vlndist.serve.app.read_body`, then validated here
 with ``extra="forbid"`` and strict types (``"1.5"`` is not a number, ``true`` is not an int). Array-valued

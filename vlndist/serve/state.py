@@ -1,4 +1,4 @@
-"""The opaque ``/v1/act`` state a client carries between calls (issue 7): msgpack, signed with
+"""The opaque ``/v1/act`` state a client carries between calls: msgpack, signed with
 HMAC-SHA256 under a secret shared by every replica, so any replica can continue any episode (no session
 affinity) and a tampered or foreign state is refused.
 
