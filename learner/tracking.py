@@ -30,6 +30,8 @@ class Tracker:
         self.mlflow = mlflow
         # MLflow's own INFO lines (creating the store's tables, ...) are not the training's output
         logging.getLogger("mlflow").setLevel(logging.WARNING)
+        # nor its progress bar when logging the model reads artifacts back (the user may turn it on)
+        os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
         # mlflow.set_tracking_uri also sets MLFLOW_TRACKING_URI; end() puts it back, so a second training
         # in the same process does not log into this run's store
         self._env_uri = os.environ.get("MLFLOW_TRACKING_URI")

@@ -12,8 +12,8 @@ longest prefix listed):
 3. ``vlndist.env``: BatchEnv, the Gymnasium env, the world
 4. ``vlndist.models``, ``vlndist.algos``, ``vlndist.replay``, ``vlndist.baselines`` and the
    scoring core of evaluation (``vlndist.eval.scoring``, ``.runner``, ``.report``)
-5. ``actors``, ``vlndist.eval.actor``, ``vlndist.serve``: processes that act with a policy (rollout workers,
-   the evaluator actor, the server)
+5. ``actors``, ``vlndist.eval.actor``, ``vlndist.serve``, ``vlndist.agent``: what acts with a policy (rollout
+   workers, the evaluator actor, the server, the Python agent on the Gymnasium env)
 6. ``learner``: the training loop and its transports
 7. ``vlndist.eval`` (the rest: the command, policy evaluation, analyses), ``vlndist.cli``, ``vlndist.__main__``
 """
@@ -32,7 +32,7 @@ LAYERS = [
     ("vlndist.env",),
     ("vlndist.models", "vlndist.algos", "vlndist.replay", "vlndist.baselines", "vlndist.eval.scoring",
      "vlndist.eval.runner", "vlndist.eval.report"),
-    ("actors", "vlndist.eval.actor", "vlndist.serve"),
+    ("actors", "vlndist.eval.actor", "vlndist.serve", "vlndist.agent"),
     ("learner",),
     ("vlndist.eval", "vlndist.cli", "vlndist.__main__"),
 ]

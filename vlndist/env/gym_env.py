@@ -144,6 +144,12 @@ class GraphNavEnv(gym.Env):
             walk = w.local(e.t_vp[0, nodes]).tolist()
         return plots.episode_rgb(scan, gold, walk, title=f"{ep.instr_id} ({ep.scan})", instruction=ep.instruction)
 
+    @property
+    def batch_observation(self) -> dict:
+        """The one-slot :class:`BatchEnv`'s own observation now (every array with a leading batch dim of 1):
+        what policies read (``vlndist.agent.Agent`` decides from it)."""
+        return self.env.obs
+
     # --- views of the batch env's state ---------------------------------------------------------------
     def _observation(self, obs: dict) -> dict:
         out = {
