@@ -172,6 +172,9 @@ def test_the_wheel_installed_in_a_fresh_venv_lists_the_configs_and_trains_from_a
         packaged = {n.removeprefix("vlndist/configs/"): z.read(n) for n in z.namelist()
                     if n.startswith("vlndist/configs/") and n.endswith(".yaml")}
         assert not [n for n in z.namelist() if n.startswith("configs/")], "configs/ must ship inside the package"
+        viewer = {n.removeprefix("vlndist/serve/viewer_static/"): z.read(n) for n in z.namelist()
+                  if n.startswith("vlndist/serve/viewer_static/")}
+    assert viewer == {p.name: p.read_bytes() for p in (ROOT / "vlndist/serve/viewer_static").iterdir()}
     assert packaged == {p.name: p.read_bytes() for p in (ROOT / "configs").glob("*.yaml")}
 
     # a fresh venv; the dependencies (torch, ray, mlflow, ...) are this environment's, seen through a .pth

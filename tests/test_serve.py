@@ -221,7 +221,9 @@ def test_engine_batched_forward_equals_single_rows(run_dir, world, episode, fram
     for row, res in zip(rows, together):
         alone = engine.decide([row])[0]
         np.testing.assert_allclose(res.logits, alone.logits, rtol=1e-4, atol=1e-5)
-    assert engine.metrics.batch.counts[engine.metrics.batch.buckets.index(8)] >= 1  # a batch of 6 was counted
+    le8, le4 = (engine.metrics.registry.get_sample_value("vlndist_batch_size_bucket", {"le": le})
+                for le in ("8.0", "4.0"))
+    assert le8 - le4 >= 1  # a batch of 6 was counted
 
 
 @pytest.mark.parametrize("space", ["tree", "panoramic"])
@@ -417,6 +419,9 @@ def test_ray_serve_from_deploy_config(run_dir, episode, monkeypatch):
         assert srv.call("GET", "/healthz", token=None).status_code == 200
         assert srv.call("GET", "/v1/model", token=None).status_code == 401
         assert srv.call("GET", "/v1/model").json()["name"] == "tree_transformer"
+        docs = srv.call("GET", "/docs", token=None)  # Swagger UI from the replica's own files
+        assert docs.status_code == 200 and "/docs/assets/swagger-ui-bundle.js" in docs.text
+        assert srv.call("GET", "/docs/assets/swagger-ui.css", token=None).headers["content-type"].startswith("text/css")
         nav = srv.call("POST", "/v1/navigate", start_body(episode)).json()
         traj, _ = act_episode(srv, episode)
         assert traj == nav["trajectory"]

@@ -43,7 +43,7 @@ def _save(fig, path: Path) -> Path:
 
 
 # --- one episode from above ---------------------------------------------------------------------------
-def _floors(z: np.ndarray, floor_height: float = 3.0) -> np.ndarray:
+def floors_of(z: np.ndarray, floor_height: float = 3.0) -> np.ndarray:
     """Floor index of each viewpoint from its height (storeys ``floor_height`` apart)."""
     if z.size == 0:
         return np.zeros(0, int)
@@ -78,7 +78,7 @@ def episode_fig(scan, gold: Sequence[int], walk: Sequence[int], *, title: str = 
 is numbered in the order it was made, the number a third of the way from where the move started, so a move
 out along an edge and the move back along it are told apart."""
     pos = np.asarray(scan.positions, float)
-    floor = _floors(pos[:, 2])
+    floor = floors_of(pos[:, 2])
     width = (pos[:, 0].max() - pos[:, 0].min()) if len(pos) else 0.0
     if rooms:
         width = max(width, max(r["rect"][2] for r in rooms) - min(r["rect"][0] for r in rooms))

@@ -1,5 +1,7 @@
 """The FastAPI application: ``POST /v1/navigate``, ``POST /v1/act``, ``GET /healthz``,
-``GET /v1/model``, ``GET /metrics`` and the OpenAPI schema (``/openapi.json``, ``/docs``).
+``GET /v1/model``, ``GET /metrics``, the OpenAPI schema (``/openapi.json``) and its Swagger UI (``/docs``, with
+its scripts and styles served from ``/docs/assets``, no CDN; no ReDoc page), and the web trajectory viewer
+(``/viewer``, with ``GET /v1/scans``, ``/v1/graph`` and ``/v1/episodes``: :mod:`vlndist.serve.viewer`).
 
 One app, two runners: uvicorn in one process (decisions batched by :class:`MicroBatcher`) and Ray Serve
 (``serve.ingress``; decisions batched by ``@serve.batch``): :func:`create_app` takes the ``decide``
@@ -9,7 +11,8 @@ Bodies are JSON by default; ``Content-Type: application/msgpack`` bodies are acc
 ``Accept: application/msgpack`` answers are msgpack. Bodies are read here (not by FastAPI) so both
 encodings go through the same size cap and the same validation, and every refusal is a 4xx naming the
 field (``{"error": {"kind", "field", "message"}}``). When ``api_token`` is set every path but ``/healthz``
-needs ``Authorization: Bearer <token>``."""
+and the Swagger UI's and the viewer's pages and assets (``/docs``, ``/docs/assets/...``, ``/viewer``,
+``/viewer/assets/...``: the same static files for every deployment, no data) needs ``Authorization: Bearer <token>``; the schema they load stays behind it."""
 
 from __future__ import annotations
 
@@ -17,15 +20,21 @@ import hmac
 import json
 import logging
 import time
+from pathlib import Path
 
+import fastapi_offline
 import msgpack
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import Response
+from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic.json_schema import models_json_schema
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.staticfiles import StaticFiles
 
+from . import viewer
 from .batching import MicroBatcher
 from .engine import Engine
 from .errors import ApiError
@@ -36,6 +45,10 @@ log = logging.getLogger("vlndist.serve")
 MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack")
 DEFAULT_MAX_BODY = 4 * 1024 * 1024
 ENDPOINTS = ("/v1/navigate", "/v1/act", "/v1/model", "/healthz", "/metrics", "/openapi.json", "/docs")
+DOCS_ASSETS = "/docs/assets"  # one more endpoint label: every file under it is counted under it
+# Swagger UI's dist files as fastapi-offline ships them: swagger-ui-bundle.js, swagger-ui.css, favicon.png
+SWAGGER_UI_DIR = Path(fastapi_offline.__file__).resolve().parent / "static"
+PUBLIC = ("/healthz", "/docs")  # with DOCS_ASSETS/...: no token needed
 
 
 async def read_body(request: Request, max_bytes: int):
@@ -96,7 +109,8 @@ class Gate:
         root = scope.get("root_path", "")
         if root and path.startswith(root):
             path = path[len(root):] or "/"
-        endpoint = path if path in ENDPOINTS else "other"
+        in_assets = path.startswith(DOCS_ASSETS + "/")
+        endpoint = DOCS_ASSETS if in_assets else path if path in ENDPOINTS else viewer.endpoint_of(path) or "other"
         status = [500]
 
         async def sending(msg):
@@ -105,7 +119,7 @@ class Gate:
             await send(msg)
 
         try:
-            if self.token and path != "/healthz":
+            if self.token and path not in PUBLIC and not in_assets and not viewer.is_public(path):
                 auth = dict(scope.get("headers") or []).get(b"authorization", b"").decode("latin-1")
                 if not auth.startswith("Bearer "):
                     err = ApiError(401, "auth", "authorization: a bearer token is required", "authorization")
@@ -141,7 +155,7 @@ def create_app(engine: Engine, codec: StateCodec, decide=None, api_token: str | 
     batcher = None
     if decide is None:
         decide = batcher = MicroBatcher(engine.decide, max_batch_size, batch_wait_s)
-    app = FastAPI(title="vlndist policy server", version="1", description=__doc__)
+    app = FastAPI(title="vlndist policy server", version="1", description=__doc__, docs_url=None, redoc_url=None)
     app.state.engine, app.state.batcher = engine, batcher
 
     @app.exception_handler(ApiError)
@@ -179,7 +193,20 @@ def create_app(engine: Engine, codec: StateCodec, decide=None, api_token: str | 
     @app.get("/metrics")
     async def metrics():
         """Prometheus text format."""
-        return Response(engine.metrics.render(), media_type="text/plain; version=0.0.4; charset=utf-8")
+        return Response(engine.metrics.render(), media_type=CONTENT_TYPE_LATEST)
+
+    viewer.add_viewer(app, engine, render)
+    app.mount(DOCS_ASSETS, StaticFiles(directory=SWAGGER_UI_DIR), name="docs-assets")
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs(request: Request):
+        """Swagger UI, loaded from this server only (under a mount prefix too: ``root_path``)."""
+        root = request.scope.get("root_path", "").rstrip("/")
+        return get_swagger_ui_html(openapi_url=root + app.openapi_url, title=f"{app.title} - Swagger UI",
+                                   swagger_js_url=f"{root}{DOCS_ASSETS}/swagger-ui-bundle.js",
+                                   swagger_css_url=f"{root}{DOCS_ASSETS}/swagger-ui.css",
+                                   swagger_favicon_url=f"{root}{DOCS_ASSETS}/favicon.png",
+                                   swagger_ui_parameters={"validatorUrl": None})  # no call to an online validator
 
     @app.post("/v1/navigate", **_body_doc("NavigateRequest", "NavigateResponse"))
     async def navigate(request: Request):
