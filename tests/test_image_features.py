@@ -118,7 +118,7 @@ def test_wrong_shapes_missing_keys_and_bad_options_are_named(image_files, tmp_pa
         open_features(data_dir, {"kind": "hdf5", "path": str(wide)})
     with pytest.raises(ValueError, match="config features.kind='resnet' is invalid"):
         load_config(SMOKE, ["features={kind: resnet}"])
-    with pytest.raises(ValueError, match="config features.file is unknown; known: kind, path"):
+    with pytest.raises(ValueError, match=r"unknown key 'features\.file' \(known: kind, path\)"):
         load_config(SMOKE, ["features={kind: tsv, file: x.tsv}"])
     with pytest.raises(FileNotFoundError, match="config features.path: .*nope.tsv is not a file"):
         train(load_config(SMOKE, SHORT + [f"features={{kind: tsv, path: {tmp_path / 'nope.tsv'}}}"]), tmp_path / "r2",

@@ -134,7 +134,7 @@ def test_an_algorithm_registered_outside_the_package_trains_through_the_loop(mod
     _, mrun = mlflow_run(run)
     assert mrun.info.status == "FINISHED" and mrun.data.metrics["train/counting_imitation_loss"] > 0
     assert 0 <= mrun.data.metrics["eval/val_seen/sr"] <= 1
-    with pytest.raises(ValueError, match="phase beta_min=0.1 is invalid for algo='counting_imitation'"):
+    with pytest.raises(ValueError, match=r"phases\.0\.beta_min=0\.1 is invalid: expected 0\.0 for algo='counting_imitation'"):
         load_config(SMOKE, ["phases=[{algo: counting_imitation, updates: 5, beta_min: 0.1}]"])
 
 

@@ -189,16 +189,16 @@ def test_replay_keys_are_validated_and_name_themselves():
     smoke = ROOT / "configs" / "smoke.yaml"
     sac = ROOT / "configs" / "synthetic_avast_sac.yaml"
     cases = [
-        (smoke, ["replay_sequence_length=-1"], "config replay_sequence_length=-1 is invalid: expected an int >= 0"),
-        (sac, ["replay_burn_in=2"], "config replay_burn_in=2 is invalid with replay_sequence_length=0"),
-        (sac, ["replay_prioritized=1"], "config replay_prioritized=1 is invalid: expected true or false"),
-        (sac, ["replay_priority_beta=1.5"], "config replay_priority_beta=1.5 is invalid"),
-        (sac, ["replay_priority_eta=-0.1"], "config replay_priority_eta=-0.1 is invalid"),
-        (sac, ["replay_priority_alpha=-1"], "config replay_priority_alpha=-1 is invalid"),
+        (smoke, ["replay_sequence_length=-1"], "replay_sequence_length=-1 is invalid: expected an int >= 0"),
+        (sac, ["replay_burn_in=2"], "replay_burn_in=2 is invalid: expected 0 with replay_sequence_length=0"),
+        (sac, ["replay_prioritized=1"], "replay_prioritized=1 is invalid: expected true or false"),
+        (sac, ["replay_priority_beta=1.5"], "replay_priority_beta=1.5 is invalid: expected a number in"),
+        (sac, ["replay_priority_eta=-0.1"], "replay_priority_eta=-0.1 is invalid: expected a number in"),
+        (sac, ["replay_priority_alpha=-1"], "replay_priority_alpha=-1 is invalid: expected a finite number >= 0"),
         (ROOT / "configs" / "synthetic_tree_sac.yaml", ["replay_sequence_length=4", "replay_state_stride=2"],
-         "config replay_state_stride=2 is invalid for model='tree_transformer': it has no recurrent state"),
+         "replay_state_stride=2 is invalid: expected 0 for model='tree_transformer' (it has no recurrent state"),
         (ROOT / "configs" / "synthetic_avast_dagger.yaml", ["replay_prioritized=true"],
-         "config replay_prioritized=True is invalid with a dagger phase"),
+         "replay_prioritized=True is invalid: expected false with a dagger phase"),
     ]
     for path, overrides, message in cases:
         with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):

@@ -104,22 +104,22 @@ def test_progress_bar_shows_updates_and_figures():
 
 
 def test_bad_config_values_are_named(tmp_path):
-    with pytest.raises(ValueError, match="unknown config key 'lerning_rate'"):
+    with pytest.raises(ValueError, match=r"unknown key 'lerning_rate' \(did you mean 'lr'\?\)"):
         load_config(ROOT / "configs" / "smoke.yaml", ["lerning_rate=0.1"])
     with pytest.raises(ValueError, match="env option reward='dist' is invalid"):
         load_config(ROOT / "configs" / "smoke.yaml", ["env.reward=dist"])
-    with pytest.raises(ValueError, match="phase algo='ppo' is invalid"):
+    with pytest.raises(ValueError, match=r"phases\.0\.algo='ppo' is invalid: expected one of bc, "):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: ppo, updates: 3}]"])
-    with pytest.raises(ValueError, match="config feature_room_prefix='strip' is invalid"):
+    with pytest.raises(ValueError, match="feature_room_prefix='strip' is invalid: expected token, drop or join"):
         load_config(ROOT / "configs" / "smoke.yaml", ["feature_room_prefix=strip"])
-    with pytest.raises(ValueError, match="config feature_weighting='count' is invalid"):
+    with pytest.raises(ValueError, match="feature_weighting='count' is invalid: expected area or presence"):
         load_config(ROOT / "configs" / "smoke.yaml", ["feature_weighting=count"])
 
 
 def test_a_phase_may_set_its_own_learning_rate(tmp_path):
     import torch
 
-    with pytest.raises(ValueError, match="phase lr=-0.1 is invalid"):
+    with pytest.raises(ValueError, match=r"phases\.0\.lr=-0\.1 is invalid: expected a number in \[0, 1\)"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 3, lr: -0.1}]"])
     config = load_config(ROOT / "configs" / "smoke.yaml", [
         "phases=[{algo: bc, updates: 2, lr: 0.02}, {algo: reinforce, updates: 1}]", "checkpoint_every=1",
@@ -164,7 +164,7 @@ def test_ablations_blank_the_instructions_or_the_features(default_world):
     assert not x.pano.any() and not x.cand_feat.any() and x.cand_angle.any()
     full = RolloutWorker(spec)
     assert full.inputs(full.env.reset(seed=0)).pano.any() and np.count_nonzero(full.env.ep_tokens[:, 2:]) > 0
-    with pytest.raises(ValueError, match="config ablate='sound' is invalid"):
+    with pytest.raises(ValueError, match="ablate='sound' is invalid: expected none, language or vision"):
         load_config(ROOT / "configs" / "smoke.yaml", ["ablate=sound"])
 
 
@@ -173,7 +173,7 @@ def test_learner_device_is_resolved_and_checked():
 
     from learner.learner import resolve_device
 
-    with pytest.raises(ValueError, match="config learner_device='gpu' is invalid"):
+    with pytest.raises(ValueError, match="learner_device='gpu' is invalid: expected auto, cpu, cuda or cuda:N"):
         load_config(ROOT / "configs" / "smoke.yaml", ["learner_device=gpu"])
     assert resolve_device("cpu") == torch.device("cpu")
     if torch.cuda.is_available():
@@ -241,7 +241,7 @@ def test_bf16_learner_precision_keeps_fp32_weights_and_gives_about_the_fp32_loss
     assert a["train/bc_loss"] != b["train/bc_loss"]  # the forward did run in bfloat16
     assert all(p.dtype == torch.float32 for p in bf16.policy.parameters())
     assert all(v.dtype == torch.float32 for st in bf16.optimizer.state.values() for k, v in st.items() if k != "step")
-    with pytest.raises(ValueError, match="config learner_precision='fp16' is invalid: expected fp32 or bf16"):
+    with pytest.raises(ValueError, match="learner_precision='fp16' is invalid: expected fp32 or bf16"):
         load_config(ROOT / "configs" / "smoke.yaml", ["learner_precision=fp16"])
 
 
@@ -269,9 +269,9 @@ def test_il_weight_adds_that_multiple_of_the_imitation_gradient(default_world):
     assert moved > 1e-3  # the imitation term does change the gradient
     with pytest.raises(ValueError, match=r"option il_weight is not one of bc's update options \(label_smoothing\)"):
         learner.update(records, "bc", il_weight=0.3)
-    with pytest.raises(ValueError, match="phase il_weight=0.2 is invalid for algo='dagger': only reinforce, sac read"):
+    with pytest.raises(ValueError, match=r"phases\.0\.il_weight=0\.2 is invalid: expected 0\.0 for algo='dagger' \(only reinforce, sac read it\)"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: dagger, updates: 3, il_weight: 0.2}]"])
-    with pytest.raises(ValueError, match="phase il_weight=-1 is invalid: expected a finite number >= 0"):
+    with pytest.raises(ValueError, match=r"phases\.0\.il_weight=-1 is invalid: expected a finite number >= 0"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: reinforce, updates: 3, il_weight: -1}]"])
     config = load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: reinforce, updates: 3, il_weight: 0.2}]"])
     assert config.phases[0].il_weight == 0.2
@@ -322,9 +322,9 @@ def test_sac_phase_syncs_its_target_at_the_start_and_warms_up_the_critics_alone(
     assert float(sac.log_alpha.detach()) != alpha0
     with pytest.raises(ValueError, match="option critic_only is not one of bc's update options"):
         learner.update(records, "bc", critic_only=True)
-    with pytest.raises(ValueError, match="phase critic_warmup=3 is invalid for algo='dagger'"):
+    with pytest.raises(ValueError, match=r"phases\.0\.critic_warmup=3 is invalid: expected 0 for algo='dagger'"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: dagger, updates: 5, critic_warmup: 3}]"])
-    with pytest.raises(ValueError, match="phase critic_warmup=-1 is invalid: expected an int >= 0"):
+    with pytest.raises(ValueError, match=r"phases\.0\.critic_warmup=-1 is invalid: expected an int >= 0"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: sac, updates: 5, critic_warmup: -1}]"])
 
 
@@ -356,9 +356,9 @@ def test_sac_temperature_options_reach_the_loss_and_bad_values_name_the_key():
                                                            "demo_episodes=4"])
     sac = config.sac_config
     assert (sac.init_alpha, sac.target_entropy_scale, sac.tau, sac.demo_coef) == (0.02, 0.3, config.sac_tau, 1.0)
-    for key, value, why in (("sac_init_alpha", "0", "> 0.0"), ("sac_target_entropy", "1.5", "<= 1.0"),
-                            ("sac_tau", "-0.1", "> 0.0")):
-        with pytest.raises(ValueError, match=f"config {key}: .* must be {why}"):
+    for key, value, why in (("sac_init_alpha", "0", "a positive number"),
+                            ("sac_target_entropy", "1.5", r"a number in \(0, 1\]"), ("sac_tau", "-0.1", r"a number in \(0, 1\]")):
+        with pytest.raises(ValueError, match=f"{key}={value} is invalid: expected {why}"):
             load_config(ROOT / "configs" / "smoke.yaml", [f"{key}={value}"])
 
 
@@ -430,9 +430,9 @@ def test_noisy_demonstrations_take_other_moves_and_keep_the_teachers_labels(defa
         "{algo: reinforce, updates: 4}]"]).phases
     assert [bc.rollout_beta(u) for u in (0, 3)] == [0.8, 0.8] and rl.rollout_beta(0) == 0.0
     assert [dagger.rollout_beta(u) for u in (0, 2, 4)] == pytest.approx([0.5, 0.3, 0.1])  # DAgger's linear schedule
-    with pytest.raises(ValueError, match="phase beta0=1.5 is invalid"):
+    with pytest.raises(ValueError, match=r"phases\.0\.beta0=1\.5 is invalid: expected a number in \[0, 1\]"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 3, beta0: 1.5}]"])
-    with pytest.raises(ValueError, match="beta_min=0.2 is invalid for algo='bc'"):
+    with pytest.raises(ValueError, match=r"phases\.0\.beta_min=0\.2 is invalid: expected 0\.0 for algo='bc'"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 3, beta0: 0.8, beta_min: 0.2}]"])
 
 
@@ -466,7 +466,7 @@ def test_weight_average_follows_its_recursion_and_is_what_is_evaluated_and_saved
     with pytest.raises(ValueError, match=r"weight_average=1\.0 is invalid: expected a decay in"):
         _learner_on("cpu", default_world, mc, weight_average=1.0)
     for bad, shown in (("1.0", "1.0"), ("-0.1", "-0.1"), ("true", "True")):
-        with pytest.raises(ValueError, match=f"config weight_average={shown} is invalid"):
+        with pytest.raises(ValueError, match=f"weight_average={shown} is invalid: expected a decay in"):
             load_config(ROOT / "configs" / "smoke.yaml", [f"weight_average={bad}"])
     # a training selects and saves the average: at the last update (checkpointed there) policy/ holds it
     config = load_config(ROOT / "configs" / "smoke.yaml", [
@@ -517,7 +517,7 @@ def test_cosine_learning_rate_schedule_runs_from_the_phases_rate_to_zero():
     assert [bc.learning_rate(u, 1e-3) for u in range(5)] == pytest.approx(
         [1e-3, 1e-3 * (2 + 2 ** 0.5) / 4, 5e-4, 1e-3 * (2 - 2 ** 0.5) / 4, 0.0])
     assert [rl.learning_rate(u, 1e-3) for u in (0, 3, 10)] == [1e-4] * 3  # constant: the phase's own rate
-    with pytest.raises(ValueError, match="phase lr_schedule='linear' is invalid"):
+    with pytest.raises(ValueError, match=r"phases\.0\.lr_schedule='linear' is invalid: expected constant or cosine"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 3, lr_schedule: linear}]"])
 
 
@@ -554,9 +554,9 @@ def test_a_phases_label_smoothing_reaches_the_bc_and_dagger_losses_and_bad_value
                              algos.BCConfig(0.2))["loss"]
     assert smooth != pytest.approx(plain, abs=1e-4)  # smoothing changes the loss
     assert smooth == pytest.approx(float(want), abs=1e-5) and dagger == pytest.approx(float(want), abs=1e-5)
-    with pytest.raises(ValueError, match="phase label_smoothing=1.0 is invalid: expected a number in"):
+    with pytest.raises(ValueError, match=r"phases\.0\.label_smoothing=1\.0 is invalid: expected a number in"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: bc, updates: 5, label_smoothing: 1.0}]"])
-    with pytest.raises(ValueError, match="phase label_smoothing=0.1 is invalid for algo='sac'"):
+    with pytest.raises(ValueError, match=r"phases\.0\.label_smoothing=0\.1 is invalid: expected 0\.0 for algo='sac'"):
         load_config(ROOT / "configs" / "smoke.yaml", ["phases=[{algo: sac, updates: 5, label_smoothing: 0.1}]"])
     with pytest.raises(ValueError, match="option label_smoothing is not one of reinforce's update options"):
         learner.update(records, "reinforce", label_smoothing=0.1)
