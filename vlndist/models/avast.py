@@ -23,6 +23,15 @@ to it). One step of :meth:`AVAST.act`:
    each candidate's embedding (its view feature + tiled orientation; STOP has a learned embedding), a
    value head on the belief state, and twin Q heads (SAC-discrete) on ``[belief state; candidate]``.
 
+**External memory** (``memory: true``; "11-777 Vision Language Navigation R2R: external memory,
+contrastive alignment and DAgger", section 3.1, after Hill et al. 2020): one slot per step, cleared per
+episode (the slots live in the recurrent state; at most ``memory_slots`` are kept, the oldest dropped first).
+Write (3.1.1): the 36 views attended by the text state ``s^u_t`` give ``f~``; ``m_t = tanh(W_m [f~; s^u_t])`` is
+appended. Read (3.1.2): the decoder output (the belief state ``s_t``) is the query of an attention over
+``m_1..t``; the readout ``r_t`` goes through the memory's LSTM, whose output is concatenated with the query
+and projected back to its size: ``o_t = W_o [LSTM(r_t); s_t]``, which the policy, value and Q heads read
+instead of ``s_t``. State with memory: ``(h, c, slots (B, S, memory_dim), count (B,), h^m, c^m)``.
+
 **Keyed noise.** The posterior sample's noise is a pure function of ``inputs.key = (episode, step)``,
 ``config.noise_seed`` and the latent index (a splitmix64 hash of the key, then Box-Muller: see
 :func:`keyed_normal`). Re-evaluating a stored episode on the learner therefore redraws exactly the noise
@@ -85,7 +94,9 @@ class AVASTConfig:
     Eqs. 2 and 4; ``cand_dim``: a candidate's embedding; ``head_hidden``: the value and Q MLPs.
     ``dropout``: on the belief state; ``feature_dropout``: on the view features. ``elbo_weight``: the ELBO's
     weight in the learner's ELBO term (divided by :attr:`AVAST.observation_size`); ``kl_weight``: the KL's weight inside the ELBO (beta; 1 = Eq. 16).
-    ``noise_seed``: a 32-bit seed mixed into the keyed posterior noise."""
+    ``noise_seed``: a 32-bit seed mixed into the keyed posterior noise. ``memory``: the external memory
+    (module doc); ``memory_dim``: a slot's size and the memory LSTM's; ``memory_slots``: slots kept (at least
+    the episode's decisions, or the oldest are dropped)."""
 
     tracker: str = "avast"
     word_dim: int = 64
@@ -101,11 +112,17 @@ class AVASTConfig:
     elbo_weight: float = 1.0
     kl_weight: float = 1.0
     noise_seed: int = 0
+    memory: bool = False
+    memory_dim: int = 128
+    memory_slots: int = 32
 
     def __post_init__(self):
         if self.tracker not in TRACKERS:
             raise ValueError(f"tracker must be one of {TRACKERS}, got {self.tracker!r}")
-        for name in ("word_dim", "hidden", "latent", "angle_dim", "pose_dim", "attn_dim", "cand_dim", "head_hidden"):
+        if not isinstance(self.memory, bool):
+            raise ValueError(f"memory must be true or false, got {self.memory!r}")
+        for name in ("word_dim", "hidden", "latent", "angle_dim", "pose_dim", "attn_dim", "cand_dim", "head_hidden",
+                     "memory_dim", "memory_slots"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
@@ -237,7 +254,7 @@ class QHead(nn.Module):
 
 class AVAST(Policy):
     """AST / AVAST state tracker + navigator (see the module doc). State: ``(h, c)`` of the tracker LSTM,
-    each (B, hidden)."""
+    each (B, hidden), and with ``memory`` the memory's slots, slot count and LSTM state."""
 
     name = "avast"
 
@@ -278,6 +295,16 @@ class AVAST(Policy):
         self.q1_head = QHead(belief_dim, c.cand_dim, c.head_hidden)
         self.q2_head = QHead(belief_dim, c.cand_dim, c.head_hidden)
         self.drop = nn.Dropout(c.dropout)
+        self.belief_dim = belief_dim
+        if c.memory:
+            M = c.memory_dim
+            self.mem_view_query = nn.Linear(H, A, bias=False)  # 3.1.1: the text state's query over the views
+            self.mem_view_key = TiledLinear(D, c.angle_dim, A, bias=False)
+            self.mem_write = nn.Linear(view_dim + H, M)  # m_t = tanh(W_m [f~; s^u_t])
+            self.mem_query = nn.Linear(belief_dim, A, bias=False)  # 3.1.2: the decoder output as the query
+            self.mem_key = nn.Linear(M, A, bias=False)
+            self.mem_lstm = nn.LSTMCell(M, M)
+            self.mem_out = nn.Linear(M + belief_dim, belief_dim)  # o_t = W_o [LSTM(r_t); query]
 
     # --- language ------------------------------------------------------------------------------------
     def encode_language(self, tokens: torch.Tensor, lengths: torch.Tensor) -> Language:
@@ -298,21 +325,69 @@ class AVAST(Policy):
         return Language(tokens=Hu, mask=mask, summary=h_last, extra=extra)
 
     def initial_state(self, language: Language):
-        return language.extra["h0"], language.extra["c0"]
+        h0, c0 = language.extra["h0"], language.extra["c0"]
+        if not self.config.memory:
+            return h0, c0
+        B, S, M = h0.shape[0], self.config.memory_slots, self.config.memory_dim
+        z = h0.new_zeros(B, M)
+        return h0, c0, h0.new_zeros(B, S, M), h0.new_zeros(B), z, z.clone()
 
     recurrent = True
 
+    def _state_sizes(self) -> list[int]:
+        c = self.config
+        H = c.hidden
+        return [H, H] if not c.memory else [H, H, c.memory_slots * c.memory_dim, 1, c.memory_dim, c.memory_dim]
+
     def state_vector(self, state) -> torch.Tensor:
-        """``[h; c]`` of the tracker LSTM, (B, 2 hidden)."""
-        return torch.cat(state, dim=-1)
+        """``[h; c]`` of the tracker LSTM, (B, 2 hidden); with memory also the slots (flattened), the slot
+        count and the memory LSTM's ``[h^m; c^m]``."""
+        if not self.config.memory:
+            return torch.cat(state, dim=-1)
+        h, c, slots, count, hm, cm = state
+        return torch.cat([h, c, slots.flatten(-2), count.unsqueeze(-1).to(h.dtype), hm, cm], dim=-1)
 
     def state_from_vector(self, vector: torch.Tensor, language: Language):
-        H = self.config.hidden
-        if vector.shape[-1] != 2 * H:
-            raise ValueError(f"a stored avast state has 2 x hidden = {2 * H} values, got {vector.shape[-1]}")
+        sizes = self._state_sizes()
+        if vector.shape[-1] != sum(sizes):
+            raise ValueError(f"a stored avast state has {sum(sizes)} values, got {vector.shape[-1]}")
         h0 = language.extra["h0"]
-        vector = vector.to(device=h0.device, dtype=h0.dtype)
-        return vector[..., :H], vector[..., H:]
+        parts = vector.to(device=h0.device, dtype=h0.dtype).split(sizes, dim=-1)
+        if not self.config.memory:
+            return parts[0], parts[1]
+        h, c, slots, count, hm, cm = parts
+        slots = slots.reshape(*slots.shape[:-1], self.config.memory_slots, self.config.memory_dim)
+        return h, c, slots, count.squeeze(-1).round(), hm, cm
+
+    # --- the external memory ---------------------------------------------------------------------------
+    def memory_write(self, text: torch.Tensor, pano: torch.Tensor, view_angle: torch.Tensor, slots: torch.Tensor,
+                     count: torch.Tensor):
+        """3.1.1: ``f~`` = the 36 views attended with the text state ``text`` (B, hidden) as the query;
+        ``m_t = tanh(W_m [f~; text])`` appended after the ``count`` filled slots (when all are full, the oldest
+        is dropped). Returns (slots, count, m_t, the view weights (B, 36))."""
+        qf, qa = self.mem_view_key.transposed(self.mem_view_query(text))
+        scores = (pano @ qf.unsqueeze(-1)).squeeze(-1) + (view_angle @ qa.unsqueeze(-1)).squeeze(-1)
+        alpha = torch.softmax(scores * (self.config.attn_dim ** -0.5), dim=-1)
+        f_feat, f_angle = (alpha.unsqueeze(-2) @ pano).squeeze(-2), (alpha.unsqueeze(-2) @ view_angle).squeeze(-2)
+        m = torch.tanh(self.mem_write(torch.cat([f_feat, tile_angle(f_angle, self.config.angle_reps), text], -1)))
+        S = slots.shape[1]
+        full = count >= S
+        slots = torch.where(full[:, None, None], torch.roll(slots, -1, dims=1), slots)
+        at = count.clamp(max=S - 1).long()
+        keep = torch.arange(S, device=slots.device)[None, :] != at[:, None]
+        slots = torch.where(keep.unsqueeze(-1), slots, m.unsqueeze(1))
+        return slots, (count + 1).clamp(max=S), m, alpha
+
+    def memory_read(self, query: torch.Tensor, slots: torch.Tensor, count: torch.Tensor, hm: torch.Tensor,
+                    cm: torch.Tensor):
+        """3.1.2: attention of ``query`` (B, belief) over the filled slots (``count`` >= 1), the readout
+        through the memory's LSTM, ``o_t = W_o [LSTM(r_t); query]``. Returns (o_t, h^m, c^m, slot weights)."""
+        scores = (self.mem_key(slots) @ self.mem_query(query).unsqueeze(-1)).squeeze(-1) * (self.config.attn_dim ** -0.5)
+        filled = torch.arange(slots.shape[1], device=slots.device)[None, :] < count[:, None]
+        beta = torch.softmax(scores.masked_fill(~filled, float("-inf")), dim=-1)
+        r = (beta.unsqueeze(-2) @ slots).squeeze(-2)
+        hm, cm = self.mem_lstm(r, (hm, cm))
+        return self.mem_out(torch.cat([hm, query], dim=-1)), hm, cm, beta
 
     # --- one step --------------------------------------------------------------------------------------
     def attend_views(self, h_prev: torch.Tensor, pano: torch.Tensor, view_angle: torch.Tensor):
@@ -376,7 +451,8 @@ class AVAST(Policy):
         training mode), ``None``: use the posterior mean. ``only_logits``: leave out what only the learner
         uses (the prior and KL, Eq. 9; the likelihood, Eq. 11; the value and Q heads)."""
         c = self.config
-        h_prev, c_prev = self.initial_state(language) if state is None else state
+        state = self.initial_state(language) if state is None else state
+        h_prev, c_prev = state[0], state[1]
         pano = feature_dropout(inputs.pano, c.feature_dropout, self.training)
         ev_feat, ev_angle = self.attend_views(h_prev, pano, inputs.view_angle)  # Eq. 2
         e_p = torch.tanh(self.f_p(None, inputs.pose))  # Eq. 3
@@ -392,13 +468,18 @@ class AVAST(Policy):
             s_tau = h
         s_u = self.summarise(language, h)  # Eq. 4
         belief = torch.cat([s_u, s_tau], dim=-1)  # s_t = [s^u; s^tau]
+        new_state = (h, cell)
+        if c.memory:  # write m_t, then read m_1..t with the belief state as the query
+            slots, count, _, _ = self.memory_write(s_u, pano, inputs.view_angle, state[2], state[3])
+            belief, hm, cm, _ = self.memory_read(belief, slots, count, state[4], state[5])
+            new_state = (h, cell, slots, count, hm, cm)
         if c.dropout > 0:
             belief = self.drop(belief)
         emb = self.candidate_embeddings(inputs)
         scores = (emb @ self.policy_proj(belief).unsqueeze(-1)).squeeze(-1)
         logits = masked_logits(scores, inputs.cand_mask)
         if only_logits:
-            return StepOutput(logits, None, None, None, (h, cell), {})
+            return StepOutput(logits, None, None, None, new_state, {})
         if self.variational:
             mu_p, lv_p = self.prior(h_prev).chunk(2, dim=-1)  # Eq. 9
             kl = gaussian_kl(mu_q, lv_q, mu_p, bounded_logvar(lv_p))  # KL(q || p): see the module doc
@@ -410,7 +491,7 @@ class AVAST(Policy):
         q1 = self.q1_head(belief, emb).masked_fill(~inputs.cand_mask, 0.0)
         q2 = self.q2_head(belief, emb).masked_fill(~inputs.cand_mask, 0.0)
         aux = {"kl": kl, "recon_logp": recon_logp, "recon_mask": recon_mask}
-        return StepOutput(logits, value, q1, q2, (h, cell), aux)
+        return StepOutput(logits, value, q1, q2, new_state, aux)
 
     def intention_logp(self, s_tau: torch.Tensor, h_prev: torch.Tensor, inputs: StepInputs):
         """Eq. 11 for every candidate at once: ``ln p(v_c | s^tau_t, h_{t-1})``, ``v_c = [cand_feat_c;
