@@ -130,7 +130,7 @@ class Learner:
         burn_in = self._burn_in(records, burn_steps, state_row, cut(burn_start, int(burn_steps.max())))
         return algos.Batch(records, valid_t, self.inputs(window_obs).to(self.device), window_obs, tokens, self.env,
                            {f: pad_field(records, f, width, self.device, start) for f in dict.fromkeys(fields)},
-                           demo_t, boot, burn_in, weights_t)
+                           demo_t, boot, burn_in, weights_t, self.inputs)
 
     def _burn_in(self, records: list, steps: np.ndarray, state_row: np.ndarray, burn_obs: dict) -> BurnIn | None:
         """Where each window's recurrent state starts: None when every row starts at its episode's start

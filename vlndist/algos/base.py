@@ -36,7 +36,9 @@ class Batch:
     time axis holds the window's decisions only (``records[i]``'s decisions ``start .. end - 1``); a window
     cut before its episode's end bootstraps from the next decision's state, as a truncated episode does;
     ``burn_in`` then says where each row's recurrent state starts (:meth:`evaluate`). ``weights`` (B,):
-    prioritized replay's importance weights, which scale each row's terms of the loss (None: uniform)."""
+    prioritized replay's importance weights, which scale each row's terms of the loss (None: uniform).
+    ``builder``: the learner's :class:`~vlndist.models.InputBuilder`, whose feature arrays hold every
+    viewpoint's panorama (contrastive pre-training draws viewpoints the episodes never visited)."""
 
     records: list
     valid: torch.Tensor
@@ -49,6 +51,7 @@ class Batch:
     bootstrap: torch.Tensor | None = None
     burn_in: BurnIn | None = None
     weights: torch.Tensor | None = None
+    builder: object = None  # the learner's InputBuilder (its features of every viewpoint), for losses that need more
 
     def evaluate(self, policy):
         """``policy``'s :meth:`~vlndist.models.Policy.evaluate` of the batch (the learner's policy, or another

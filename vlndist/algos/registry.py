@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from .base import Algorithm
 from .bc import BC
+from .contrastive import Contrastive
 from .dagger import DAgger
 from .elbo import ELBOTerm
 from .on_track import OnTrackTerm
@@ -18,6 +19,7 @@ ALGORITHMS: dict[str, type[Algorithm]] = {
     "dagger": DAgger,
     "reinforce": REINFORCE,
     "sac": SACDiscrete,
+    "contrastive": Contrastive,
 }
 
 AUXILIARIES = (ELBOTerm, OnTrackTerm)

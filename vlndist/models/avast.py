@@ -32,6 +32,12 @@ appended. Read (3.1.2): the decoder output (the belief state ``s_t``) is the que
 and projected back to its size: ``o_t = W_o [LSTM(r_t); s_t]``, which the policy, value and Q heads read
 instead of ``s_t``. State with memory: ``(h, c, slots (B, S, memory_dim), count (B,), h^m, c^m)``.
 
+**Contrastive joint representation** (``alignment: true``; the same paper, section 3.2): the policy holds an
+:class:`~vlndist.models.alignment.AlignmentModel` of its own (``alignment_dim``: its joint representation);
+at each step its joint representation of the instruction and the current panorama is appended to the
+tracker's input (``[e^v; e^p; j_t]``), detached: ``algo: contrastive`` pre-trains it on aligned and
+misaligned pairs, and the navigator reads it as a feature (untrained, it is a fixed random projection).
+
 **Keyed noise.** The posterior sample's noise is a pure function of ``inputs.key = (episode, step)``,
 ``config.noise_seed`` and the latent index (a splitmix64 hash of the key, then Box-Muller: see
 :func:`keyed_normal`). Re-evaluating a stored episode on the learner therefore redraws exactly the noise
@@ -74,6 +80,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 
+from .alignment import AlignmentConfig, AlignmentModel
 from .core import Language, Policy, StepOutput, feature_dropout, masked_logits
 from .inputs import StepInputs
 
@@ -96,7 +103,8 @@ class AVASTConfig:
     weight in the learner's ELBO term (divided by :attr:`AVAST.observation_size`); ``kl_weight``: the KL's weight inside the ELBO (beta; 1 = Eq. 16).
     ``noise_seed``: a 32-bit seed mixed into the keyed posterior noise. ``memory``: the external memory
     (module doc); ``memory_dim``: a slot's size and the memory LSTM's; ``memory_slots``: slots kept (at least
-    the episode's decisions, or the oldest are dropped)."""
+    the episode's decisions, or the oldest are dropped). ``alignment``: the contrastive joint representation
+    (module doc); ``alignment_dim``: its size."""
 
     tracker: str = "avast"
     word_dim: int = 64
@@ -115,14 +123,17 @@ class AVASTConfig:
     memory: bool = False
     memory_dim: int = 128
     memory_slots: int = 32
+    alignment: bool = False
+    alignment_dim: int = 64
 
     def __post_init__(self):
         if self.tracker not in TRACKERS:
             raise ValueError(f"tracker must be one of {TRACKERS}, got {self.tracker!r}")
-        if not isinstance(self.memory, bool):
-            raise ValueError(f"memory must be true or false, got {self.memory!r}")
+        for name in ("memory", "alignment"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         for name in ("word_dim", "hidden", "latent", "angle_dim", "pose_dim", "attn_dim", "cand_dim", "head_hidden",
-                     "memory_dim", "memory_slots"):
+                     "memory_dim", "memory_slots", "alignment_dim"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
@@ -264,7 +275,10 @@ class AVAST(Policy):
         H, A, D, Z = c.hidden, c.attn_dim, feature_dim, c.latent
         self.variational = c.tracker == "avast"
         view_dim = D + c.angle_dim  # v_i = [v^ResNet; v^Orientation]
-        obs_dim = view_dim + c.pose_dim  # [e^v; e^p]
+        obs_dim = view_dim + c.pose_dim + (c.alignment_dim if c.alignment else 0)  # [e^v; e^p (; j_t)]
+        if c.alignment:
+            self.alignment = AlignmentModel(AlignmentConfig(word_dim=c.word_dim, hidden=H // 2 or 1,
+                                                            joint_dim=c.alignment_dim), vocab_size, D)
         # Eq. 1: f_u over word embeddings, g_tau0 for h_0^tau
         self.embed = nn.Embedding(vocab_size, c.word_dim, padding_idx=0)
         self.f_u = nn.LSTM(c.word_dim, H, batch_first=True)
@@ -322,6 +336,8 @@ class AVAST(Policy):
         h_last, c_last = h_n[-1], c_n[-1]
         extra = {"h0": torch.tanh(self.g_tau0(h_last)), "c0": c_last,
                  "word_keys": self.word_key(Hu), "word_values": self.word_value(Hu)}
+        if self.config.alignment:
+            extra["align_u"] = self.alignment.encode(tokens, lengths)
         return Language(tokens=Hu, mask=mask, summary=h_last, extra=extra)
 
     def initial_state(self, language: Language):
@@ -456,7 +472,10 @@ class AVAST(Policy):
         pano = feature_dropout(inputs.pano, c.feature_dropout, self.training)
         ev_feat, ev_angle = self.attend_views(h_prev, pano, inputs.view_angle)  # Eq. 2
         e_p = torch.tanh(self.f_p(None, inputs.pose))  # Eq. 3
-        obs = torch.cat([ev_feat, tile_angle(ev_angle, c.angle_reps), e_p], dim=-1)  # [e^v; e^p]
+        parts = [ev_feat, tile_angle(ev_angle, c.angle_reps), e_p]  # [e^v; e^p]
+        if c.alignment:  # the pre-trained joint representation of the instruction and this panorama, as a feature
+            parts.append(self.alignment(language.extra["align_u"], inputs.pano)[1].detach())
+        obs = torch.cat(parts, dim=-1)
         B, C = inputs.cand_mask.shape
         if self.variational:
             mu_q, lv_q = self.posterior(torch.cat([obs, h_prev], dim=-1)).chunk(2, dim=-1)  # Eq. 10
