@@ -73,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     from learner.config import load_config
+    from vlndist.data.errors import WriteError
 
     from .distributed import in_ray_job, train_distributed
 
@@ -92,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
             args.out = str(Path(os.environ["VLNDIST_RUNS"]) / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S')}")
         train_distributed(config, Path(args.out).expanduser() if args.out else None, tracking_uri=args.tracking_uri,
                           address=args.address, resume=args.resume, quiet=args.quiet)
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, FileNotFoundError, WriteError) as e:
         print(f"python -m learner: error: {e}", file=sys.stderr)
         return 2
     return 0

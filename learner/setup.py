@@ -13,6 +13,7 @@ import yaml
 
 from actors.rollout import WorkerSpec
 from vlndist.data import DataDir
+from vlndist.data.check import warn_gold_path_jumps
 from vlndist.data.features import FeatureStore, open_features
 from vlndist.data.paths import atomic_write_bytes
 from vlndist.data.spec import feature_words
@@ -56,6 +57,8 @@ def prepare_run(config: TrainConfig, out: Path | None) -> RunSetup:
     env_config = config.env_config
     cfg_dict = {**config.to_dict(), "data": str(data_dir)}
     atomic_write_bytes(run / "config.yaml", yaml.safe_dump(cfg_dict, sort_keys=False).encode())
+    # a gold path step that is no edge: the expert's labels and the path metrics disagree with the env's moves
+    warn_gold_path_jumps(data, [config.train_split, config.select_split, *config.eval_splits])
     vocab = Vocabulary.build(e.instruction for e in data.episodes(config.train_split))
     vocab.save(run / "vocab.json")
     feature_options = config.feature_spec.options(data, config.train_split)

@@ -234,12 +234,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .data import DataError
+    from .data import DataError, WriteError
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (DataError, FileNotFoundError, KeyError, ValueError) as e:
+    except (DataError, WriteError, FileNotFoundError, KeyError, ValueError) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"vlndist: error: {msg}", file=sys.stderr)
         return 2

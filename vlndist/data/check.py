@@ -1,20 +1,28 @@
 """``vlndist data check``: validate an R2R-format data directory and count what it holds.
 
-Checks every connectivity file (JSON, fields, sizes), every requested split (fields, known scans and
-viewpoints), that every gold path follows edges, and that ``distance`` equals the gold path's length within
-0.01 m. Each problem names the file, the record and the bad value.
+Checks every connectivity file (JSON, field types, sizes), every requested split (fields, known scans and
+viewpoints), that every gold path follows edges, that ``distance`` equals the gold path's length within
+0.01 m, every object annotation file (names, view indices, and ``bbox2d`` boxes of four finite numbers >= 0
+inside the 640x480 view) and every image feature file in ``features/`` (shape, finite values). Each problem
+names the file, the record and the bad value.
+
+:func:`warn_gold_path_jumps` is what a training prints about the splits it uses: a gold path step between two
+viewpoints that no edge joins, counted per split.
 """
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from .dataset import DataDir
 from .episodes import annotation_file, derived_splits, load_split
 from .errors import DataError
+from .features import check_feature_file, read_object_file
 
 DISTANCE_TOLERANCE = 0.01
 
@@ -24,6 +32,8 @@ class CheckReport:
     root: Path
     scans: dict = field(default_factory=dict)
     splits: dict = field(default_factory=dict)
+    objects: dict = field(default_factory=dict)
+    features: dict = field(default_factory=dict)
     errors: list[str] = field(default_factory=list)
 
     @property
@@ -37,6 +47,11 @@ class CheckReport:
             lines.append(f"scans: {s['scans']}  viewpoints: {s['viewpoints']} ({s['included']} included, "
                          f"{s['isolated']} included without an edge)  edges: {s['edges']}  "
                          f"mean degree: {s['mean_degree']:.2f}  disconnected scans: {s['disconnected_scans']}")
+        if self.objects:
+            o = self.objects
+            lines.append(f"object files: {o['files']}  objects: {o['objects']}  boxes: {o['boxes']}")
+        for name, n in self.features.items():
+            lines.append(f"features {name}: {n} viewpoints")
         if self.splits:
             lines.append(f"{'split':<16}{'episodes':>10}{'instructions':>14}{'scans':>8}")
             for name, c in self.splits.items():
@@ -77,6 +92,8 @@ def check_data_dir(root: str | Path, splits: list[str] | None = None) -> CheckRe
             "mean_degree": float(deg.mean()) if len(deg) else 0.0,
             "disconnected_scans": sum(_components(s) > 1 for s in scans.values()),
         }
+    _check_objects(data, report)
+    _check_features(data, report)
     if splits is None:
         splits = [s for s in data.splits() if s not in derived_splits(data.root)] + list(derived_splits(data.root))
     for split in splits:
@@ -129,6 +146,86 @@ def _check_paths(data: DataDir, split: str, episodes, scans) -> list[str]:
                 errors.append(f"{where}: distance {ep.distance} differs from the path length {length:.3f} "
                               f"by more than {DISTANCE_TOLERANCE} m")
     return errors
+
+
+def _check_objects(data: DataDir, report: CheckReport) -> None:
+    folder = data.root / "objects"
+    if not folder.is_dir():
+        return
+    files = objects = boxes = 0
+    for f in sorted(folder.glob("*.json")):
+        files += 1
+        try:
+            objs = read_object_file(f)[2]
+        except DataError as e:
+            report.errors.append(str(e))
+            continue
+        objects += len(objs)
+        boxes += sum(len(b) for _, _, b in objs.values())
+    report.objects = {"files": files, "objects": objects, "boxes": boxes}
+
+
+def _check_features(data: DataDir, report: CheckReport) -> None:
+    folder = data.root / "features"
+    if not folder.is_dir():
+        return
+    for f in sorted(p for pat in ("*.tsv", "*.hdf5", "*.h5") for p in folder.glob(pat)):
+        try:
+            report.features[f.name] = check_feature_file(f)
+        except DataError as e:
+            report.errors.append(str(e))
+
+
+class Jump(NamedTuple):
+    """A gold path step from ``source`` to ``target`` (viewpoint ids), step ``step`` of path ``path_id``, that
+    is not an edge of the scan's graph."""
+
+    path_id: int
+    step: int
+    source: str
+    target: str
+
+
+def gold_path_jumps(data: DataDir, split: str) -> list[Jump]:
+    """Every gold path step of ``split`` that is not an edge of the graph (each path once, in file order).
+    Paths on unknown scans or through unknown viewpoints are left to :func:`check_data_dir`."""
+    jumps: list[Jump] = []
+    seen: set[int] = set()
+    for ep in data.episodes(split):
+        if ep.path_id in seen or ep.distance is None:
+            continue
+        seen.add(ep.path_id)
+        try:
+            scan = data.scan(ep.scan)
+        except DataError:
+            continue
+        if not all(v in scan.index for v in ep.path):
+            continue
+        for k, (a, b) in enumerate(zip(ep.path[:-1], ep.path[1:])):
+            if scan.edge_slot(scan.index[a], scan.index[b]) < 0:
+                jumps.append(Jump(ep.path_id, k, a, b))
+    return jumps
+
+
+def warn_gold_path_jumps(data: DataDir, splits) -> dict[str, int]:
+    """Warn (on stderr, once per split) of the gold path steps of these splits that are not edges of the
+    graph; returns ``{split: count}``. Such a step makes the path's metrics and the expert's labels disagree
+    with the moves the env allows."""
+    counts: dict[str, int] = {}
+    for split in dict.fromkeys(splits):
+        jumps = gold_path_jumps(data, split)
+        counts[split] = len(jumps)
+        if jumps:
+            src = annotation_file(data.root, split) if split not in derived_splits(data.root) else \
+                f"split {split!r} of {data.root / 'annotations'}"
+            j = jumps[0]
+            paths = len({x.path_id for x in jumps})
+            many = len(jumps) > 1
+            print(f"vlndist: warning: {src}: {len(jumps)} gold path step{'s' if many else ''} (in {paths} "
+                  f"path{'s' if paths > 1 else ''}) of split {split!r} {'are not edges' if many else 'is not an edge'} "
+                  f"of the graph (first: path_id {j.path_id}, step {j.step}: {j.source!r} -> {j.target!r}); "
+                  "vlndist data check lists them", file=sys.stderr, flush=True)
+    return counts
 
 
 def _components(scan) -> int:

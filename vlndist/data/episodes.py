@@ -11,11 +11,10 @@ scans, and ``train_rest`` / ``val_seen_rest`` are train / val_seen without them.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import DataError, parse_json_array
+from .errors import DataError, is_finite_number, parse_json_array
 
 STANDARD_SPLITS = ("train", "val_seen", "val_unseen", "test")
 
@@ -104,12 +103,12 @@ def parse_annotations(raw: bytes, path: Path) -> list[Episode]:
             raise DataError(path, f"scan must be a non-empty string, got {scan!r}", where)
         if not isinstance(vps, list) or not vps or not all(isinstance(v, str) and v for v in vps):
             raise DataError(path, f"path must be a non-empty list of viewpoint ids, got {str(vps)[:80]}", where)
-        if not isinstance(heading, (int, float)) or isinstance(heading, bool) or not math.isfinite(heading):
+        if not is_finite_number(heading):
             raise DataError(path, f"heading must be a finite number, got {heading!r}", where)
         if not isinstance(instrs, list) or not instrs or not all(isinstance(s, str) for s in instrs):
             raise DataError(path, f"instructions must be a non-empty list of strings, got {str(instrs)[:80]}", where)
         distance = rec.get("distance")
-        if distance is not None and (not isinstance(distance, (int, float)) or not math.isfinite(distance) or distance < 0):
+        if distance is not None and (not is_finite_number(distance) or distance < 0):
             raise DataError(path, f"distance must be a non-negative number, got {distance!r}", where)
         for k, text in enumerate(instrs):
             out.append(Episode(f"{pid}_{k}", pid, scan, tuple(vps), float(heading), text,

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DataError
+from .errors import DataError, is_finite_number
 from .geometry import IMAGE_H, IMAGE_W, NUM_VIEWS
 from .paths import atomic_write_bytes, cache_dir
 from .scan import Scan
@@ -74,12 +74,71 @@ def object_vocabulary(objects_dir: Path, scans: Iterable[str], dim: int, room_pr
         scan, vp = _split_key(f.stem, f)
         if scan not in wanted:
             continue
-        data = _read_json(f)
-        for obj in (data.get(vp) or {}).values() if isinstance(data, dict) else ():
-            for t in object_tokens(str(obj.get("name", "")) if isinstance(obj, dict) else "", room_prefix):
+        for name, _, _ in read_object_file(f)[2].values():
+            for t in object_tokens(name, room_prefix):
                 counts[t] = counts.get(t, 0) + 1
     ranked = sorted((t for t, c in counts.items() if c >= min_count), key=lambda t: (-counts[t], t))
     return {t: i for i, t in enumerate(ranked[: dim - 1])}
+
+
+def read_object_file(path: Path) -> tuple[str, str, dict[str, tuple[str, list[int], list[list[float]]]]]:
+    """``(scan, viewpoint, {object_id: (name, views, boxes)})`` of one ``objects/{scan}_{viewpoint}.json``, every
+    value checked: ``name`` a string, ``visible_pos`` view indices in 0..35, ``bbox2d`` one ``[x, y, w, h]``
+    per view, four finite numbers >= 0 with the box inside the 640x480 view. A DataError names the file,
+    the object and the bad value."""
+    path = Path(path)
+    scan, vp = _split_key(path.stem, path)
+    data = _read_json(path)
+    objs = data.get(vp) if isinstance(data, dict) else None
+    if not isinstance(objs, dict):
+        raise DataError(path, f"expected {{{vp!r}: {{object_id: ...}}}}", f"{scan}_{vp}")
+    out = {}
+    for oid, obj in objs.items():
+        def bad(message):
+            raise DataError(path, f"bad object annotation: {message}", f"{scan}_{vp} object {oid}")
+
+        if not isinstance(obj, dict):
+            bad(f"expected a map, got {type(obj).__name__}")
+        for key in ("name", "visible_pos", "bbox2d"):
+            if key not in obj:
+                bad(f"missing field {key!r}")
+        name, views, boxes = obj["name"], obj["visible_pos"], obj["bbox2d"]
+        if not isinstance(name, str):
+            bad(f"field 'name' must be a string, got {name!r:.40}")
+        if not isinstance(views, list):
+            bad(f"field 'visible_pos' must be a list of view indices, got {views!r:.40}")
+        for ix in views:
+            if not _is_int(ix) or not 0 <= ix < NUM_VIEWS:
+                bad(f"view index {ix!r:.40} outside 0..{NUM_VIEWS - 1} (field 'visible_pos')")
+        if not isinstance(boxes, list) or len(boxes) != len(views):
+            n = len(boxes) if isinstance(boxes, list) else type(boxes).__name__
+            bad(f"field 'bbox2d' must hold one box per visible_pos entry ({len(views)}), got {n}")
+        for k, box in enumerate(boxes):
+            problem = _box_problem(box)
+            if problem:
+                bad(f"field 'bbox2d' box {k} {str(box)[:60]}: {problem}")
+        out[str(oid)] = (name, views, boxes)
+    return scan, vp, out
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _box_problem(box) -> str | None:
+    """Why ``box`` is not an ``[x, y, w, h]`` inside the 640x480 view (None when it is)."""
+    if not isinstance(box, list) or len(box) != 4:
+        return "expected [x, y, w, h]"
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in box):
+        return "x, y, w and h must be numbers"
+    if not all(is_finite_number(v) for v in box):
+        return "x, y, w and h must be finite"
+    x, y, w, h = box
+    if min(box) < 0:
+        return "x, y, w and h must be >= 0"
+    if x + w > IMAGE_W or y + h > IMAGE_H:
+        return f"the box reaches beyond the {IMAGE_W}x{IMAGE_H} view"
+    return None
 
 
 def token_bucket(token: str, dim: int) -> int:
@@ -183,7 +242,8 @@ class FeatureStore:
             raise DataError(objects_dir, "no object annotation files")
         h = hashlib.blake2b(digest_size=10)
         key = [dim, room_prefix, sorted((vocab or {}).items()), _CACHE_VERSION]
-        h.update(json.dumps(key + ([weighting] if weighting != "area" else [])).encode())  # old caches stay valid
+        # old caches stay valid across weightings; arrays from before the value checks are built again
+        h.update(json.dumps(key + ([weighting] if weighting != "area" else []) + ["checked"]).encode())
         for f in files:
             st = f.stat()
             h.update(f"{f.name}:{st.st_size}:{st.st_mtime_ns};".encode())
@@ -192,30 +252,21 @@ class FeatureStore:
 
         def fill(out: np.ndarray) -> None:
             area = 1.0 / (IMAGE_W * IMAGE_H)
-            for r, (f, (scan, vp)) in enumerate(zip(files, keys)):
-                data = _read_json(f)
-                objs = data.get(vp) if isinstance(data, dict) else None
-                if not isinstance(objs, dict):
-                    raise DataError(f, f"expected {{{vp!r}: {{object_id: ...}}}}", f"{scan}_{vp}")
-                for oid, obj in objs.items():
-                    try:
-                        name, views, boxes = obj["name"], obj["visible_pos"], obj["bbox2d"]
-                        if len(views) != len(boxes):
-                            raise ValueError("visible_pos and bbox2d differ in length")
-                        toks = object_tokens(str(name), room_prefix)
-                        buckets = [vocab.get(t, dim - 1) if vocab is not None else token_bucket(t, dim) for t in toks]
-                        for ix, box in zip(views, boxes):
-                            if not 0 <= int(ix) < NUM_VIEWS:
-                                raise ValueError(f"view index {ix} outside 0..35")
-                            w = float(box[2]) * float(box[3]) * area
-                            for b in buckets:
-                                out[r, int(ix), b] += w
-                    except (KeyError, TypeError, ValueError, IndexError) as e:
-                        raise DataError(f, f"bad object annotation: {e}", f"{scan}_{vp} object {oid}") from None
+            for r, f in enumerate(files):
+                for name, views, boxes in read_object_file(f)[2].values():
+                    toks = object_tokens(name, room_prefix)
+                    buckets = [vocab.get(t, dim - 1) if vocab is not None else token_bucket(t, dim) for t in toks]
+                    for ix, box in zip(views, boxes):
+                        w = float(box[2]) * float(box[3]) * area
+                        for b in buckets:
+                            out[r, ix, b] += w
             if weighting == "presence":
                 np.greater(out, 0.0, out=out)
             else:
                 np.log1p(AREA_SCALE * out, out=out)
+            bad = np.flatnonzero(~np.isfinite(out).all(axis=(1, 2)))
+            if len(bad):
+                raise DataError(files[bad[0]], "object features hold NaN or infinite values", "{}_{}".format(*keys[bad[0]]))
 
         array = _cached_array(base, (len(files), NUM_VIEWS, dim), fill, keys)
         return cls(array, keys, str(objects_dir), "objects")
@@ -230,31 +281,10 @@ class FeatureStore:
         key = hashlib.blake2b(f"{path.resolve()}:{st.st_size}:{st.st_mtime_ns}:{_CACHE_VERSION}".encode(),
                               digest_size=10).hexdigest()
         base = cache_dir("features") / f"tsv-{key}"
-        rows: list[tuple[str, str, bytes]] = []
-        dim = None
-        with open(path, "rb") as f:
-            for lineno, line in enumerate(f, 1):
-                if not line.strip():
-                    continue
-                fields = line.rstrip(b"\r\n").split(b"\t")
-                if len(fields) != 6:
-                    raise DataError(path, f"expected 6 tab-separated fields, got {len(fields)}", f"line {lineno}")
-                scan, vp = fields[0].decode(), fields[1].decode()
-                try:
-                    raw = base64.b64decode(fields[5], validate=True)
-                except (binascii.Error, ValueError) as e:
-                    raise DataError(path, f"features are not valid base64: {e}", f"line {lineno} ({scan}_{vp})") from None
-                n = len(raw) // 4
-                if len(raw) % 4 or n % NUM_VIEWS or n == 0:
-                    raise DataError(path, f"features hold {len(raw)} bytes, not float32 (36, D)", f"line {lineno} ({scan}_{vp})")
-                if dim is None:
-                    dim = n // NUM_VIEWS
-                elif n != dim * NUM_VIEWS:
-                    raise DataError(path, f"features have shape (36, {n // NUM_VIEWS}), expected (36, {dim})",
-                                    f"line {lineno} ({scan}_{vp})")
-                rows.append((scan, vp, raw))
+        rows = [(scan, vp, raw) for _, scan, vp, raw in _tsv_rows(path)]
         if not rows:
             raise DataError(path, "no feature rows")
+        dim = len(rows[0][2]) // 4 // NUM_VIEWS
         keys = [(s, v) for s, v, _ in rows]
 
         def fill(out: np.ndarray) -> None:
@@ -340,6 +370,59 @@ class H5FeatureStore(FeatureStore):
             raise KeyError(f"{self.source}: no features for {scan.name}_{scan.viewpoint_ids[vps.ravel()[rows < 0][0]]}")
         out = np.stack([self._read(int(r)) for r in rows]) if len(rows) else np.zeros((0, NUM_VIEWS, self._dim), np.float32)
         return out.reshape(vps.shape + (NUM_VIEWS, self._dim))
+
+
+def _tsv_rows(path: Path):
+    """``(line number, scan, viewpoint, raw float32 bytes)`` of each row of an R2R TSV feature file, checked
+    for its fields, base64 and a (36, D) shape that is the same on every row."""
+    dim = None
+    with open(path, "rb") as f:
+        for lineno, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            fields = line.rstrip(b"\r\n").split(b"\t")
+            if len(fields) != 6:
+                raise DataError(path, f"expected 6 tab-separated fields, got {len(fields)}", f"line {lineno}")
+            try:
+                scan, vp = fields[0].decode(), fields[1].decode()
+            except UnicodeDecodeError as e:
+                raise DataError(path, f"scanId and viewpointId must be UTF-8 text: {e}", f"line {lineno}") from None
+            try:
+                raw = base64.b64decode(fields[5], validate=True)
+            except (binascii.Error, ValueError) as e:
+                raise DataError(path, f"features are not valid base64: {e}", f"line {lineno} ({scan}_{vp})") from None
+            n = len(raw) // 4
+            if len(raw) % 4 or n % NUM_VIEWS or n == 0:
+                raise DataError(path, f"features hold {len(raw)} bytes, not float32 (36, D)", f"line {lineno} ({scan}_{vp})")
+            if dim is None:
+                dim = n // NUM_VIEWS
+            elif n != dim * NUM_VIEWS:
+                raise DataError(path, f"features have shape (36, {n // NUM_VIEWS}), expected (36, {dim})",
+                                f"line {lineno} ({scan}_{vp})")
+            yield lineno, scan, vp, raw
+
+
+def check_feature_file(path: Path) -> int:
+    """Read every row (TSV) or dataset (HDF5) of an image feature file without caching it, checking its
+    shape and that every value is finite; returns the number of viewpoints. A DataError names the file and
+    the row or dataset."""
+    path = Path(path)
+    if path.suffix == ".tsv":
+        n = 0
+        for lineno, scan, vp, raw in _tsv_rows(path):
+            if not np.isfinite(np.frombuffer(raw, dtype=np.float32)).all():
+                raise DataError(path, "features hold NaN or infinite values", f"line {lineno} ({scan}_{vp})")
+            n += 1
+        if not n:
+            raise DataError(path, "no feature rows")
+        return n
+    store = H5FeatureStore(path)
+    try:
+        for r in range(len(store.keys)):
+            store._read(r)
+    finally:
+        store._file.close()
+    return len(store.keys)
 
 
 def _split_key(stem: str, source: Path) -> tuple[str, str]:

@@ -23,10 +23,10 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
 from . import geometry
-from .errors import DataError
+from .errors import DataError, is_finite_number
 from .paths import atomic_write_bytes, bytes_digest, cache_dir
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3  # 3: scans parsed before the field type checks are parsed again
 _ARRAYS = (
     "viewpoint_ids", "included", "positions", "heights", "nbr_ptr", "nbr_idx", "nbr_len",
     "nbr_heading", "nbr_elevation", "nbr_view", "avast_rank", "distances", "next_hop",
@@ -220,22 +220,31 @@ def _parse_connectivity(raw: bytes, path: Path) -> dict:
             raise DataError(path, f"image_id must be a non-empty string, got {vp!r}", where)
         where = f"record {i} ({vp})"
         pose = rec["pose"]
-        if not isinstance(pose, list) or len(pose) != 16 or not all(isinstance(x, (int, float)) for x in pose):
-            raise DataError(path, f"pose must be 16 numbers, got {str(pose)[:60]}", where)
-        u = rec["unobstructed"]
-        if not isinstance(u, list) or len(u) != n:
-            raise DataError(path, f"unobstructed must list {n} booleans, got {len(u) if isinstance(u, list) else u!r}", where)
+        if not isinstance(pose, list) or len(pose) != 16 or not all(is_finite_number(x) for x in pose):
+            raise DataError(path, f"field 'pose' must be 16 finite numbers, got {str(pose)[:60]}", where)
+        inc = rec["included"]
+        if not isinstance(inc, bool):
+            raise DataError(path, f"field 'included' must be true or false, got {inc!r:.40}", where)
+        for key in ("unobstructed", "visible"):
+            u = rec.get(key, [])
+            if (key in rec or key == "unobstructed") and (
+                    not isinstance(u, list) or len(u) != n or not all(isinstance(x, bool) for x in u)):
+                got = f"{len(u)} values" if isinstance(u, list) and len(u) != n else f"{str(u)[:60]}"
+                raise DataError(path, f"field {key!r} must list {n} booleans (true or false), got {got}", where)
+        height = rec.get("height", pose[11])
+        if not is_finite_number(height):
+            raise DataError(path, f"field 'height' must be a finite number, got {height!r:.40}", where)
         ids.append(vp)
-        included[i] = bool(rec["included"])
+        included[i] = inc
         pos[i] = (pose[3], pose[7], pose[11])
-        heights[i] = float(rec.get("height", pose[11]))
-        unob[i] = np.asarray(u, dtype=bool)
+        heights[i] = float(height)
+        unob[i] = np.asarray(rec["unobstructed"], dtype=bool)
     if len(set(ids)) != n:
         dup = next(v for v in ids if ids.count(v) > 1)
         raise DataError(path, f"duplicate image_id {dup!r}")
     if not np.isfinite(pos).all():
         bad = int(np.flatnonzero(~np.isfinite(pos).all(axis=1))[0])
-        raise DataError(path, "pose holds a non-finite position", f"record {bad} ({ids[bad]})")
+        raise DataError(path, "field 'pose' holds a non-finite position", f"record {bad} ({ids[bad]})")
     np.fill_diagonal(unob, False)
     unob &= included[:, None] & included[None, :]
     src, dst = np.nonzero(unob)

@@ -331,11 +331,11 @@ class RecurrentReplay:
 
     @classmethod
     def from_snapshot(cls, data: bytes, where: str = "replay snapshot: ") -> "RecurrentReplay":
-        return cls.from_state_dict(snapshot.decode(data, where), where)
+        return snapshot.load_state(cls.from_state_dict, snapshot.decode(data, where), where)
 
     def restore(self, data: bytes) -> None:
         """Become the snapshotted replay: its configuration, records, counters and RNG state."""
-        self.load_state_dict(snapshot.decode(data), "replay snapshot: ")
+        snapshot.load_state(self.load_state_dict, snapshot.decode(data), "replay snapshot: ")
 
     def save_snapshot(self, path) -> Path:
         return snapshot.save(self, path)

@@ -4,6 +4,7 @@ language can read, and every decoder names the field it could not accept (DESIGN
 
 from __future__ import annotations
 
+import math
 import zlib
 
 import msgpack
@@ -28,13 +29,14 @@ def unpack_array(value, field: str, dtype: str, ndim: int | None = None, where: 
     dt, shape, raw = value
     if dt != dtype:
         bad(f"dtype {dt!r}, expected {dtype!r}")
-    if not isinstance(shape, (list, tuple)) or not all(isinstance(s, int) and s >= 0 for s in shape):
-        bad(f"shape {shape!r} is not a list of non-negative ints")
+    if not isinstance(shape, (list, tuple)) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
+                                                       for s in shape):
+        bad(f"shape {shape!r:.60} is not a list of non-negative ints")
     if ndim is not None and len(shape) != ndim:
-        bad(f"shape {list(shape)} has {len(shape)} dimensions, expected {ndim}")
+        bad(f"shape {list(shape)!r:.60} has {len(shape)} dimensions, expected {ndim}")
     if not isinstance(raw, (bytes, bytearray)):
         bad(f"data is {type(raw).__name__}, expected bytes")
-    n = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    n = math.prod(shape)  # Python ints: a hostile shape cannot wrap around to a small size
     itemsize = np.dtype(dtype).itemsize
     if len(raw) != n * itemsize:
         bad(f"{len(raw)} bytes for shape {list(shape)} of {dtype} (expected {n * itemsize})")
@@ -59,8 +61,8 @@ def rng_from_state(value, where: str = "") -> np.random.Generator:
         bg.state = {"bit_generator": "PCG64",
                     "state": {"state": int(value["state"]), "inc": int(value["inc"])},
                     "has_uint32": int(value["has_uint32"]), "uinteger": int(value["uinteger"])}
-    except (KeyError, TypeError, ValueError) as e:
-        raise ValueError(f"{where}field 'rng': not a PCG64 state ({e})") from None
+    except (KeyError, TypeError, ValueError, OverflowError) as e:
+        raise ValueError(f"{where}field 'rng': not a PCG64 state ({type(e).__name__}: {e})") from None
     return np.random.Generator(bg)
 
 
@@ -100,8 +102,23 @@ def loads(data, where: str = ""):
         raise ValueError(f"{where}expected bytes, got {type(data).__name__}")
     try:
         return msgpack.unpackb(data, raw=False, strict_map_key=True)
-    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as e:
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError, OverflowError) as e:
         raise ValueError(f"{where}not valid msgpack ({type(e).__name__}: {e})") from None
+
+
+# what a malformed (but well-sealed) state can make a loader raise besides ValueError: decoders turn these
+# into a ValueError naming the source (:func:`malformed_as_value_error`)
+MALFORMED = (TypeError, OverflowError, KeyError, IndexError, AttributeError, MemoryError, RecursionError,
+             ZeroDivisionError)
+
+
+def malformed_as_value_error(where: str, load, *args):
+    """``load(*args)``; any error of :data:`MALFORMED` raised as a ValueError starting with ``where``, so a
+    decoder's callers catch one type for every malformed input."""
+    try:
+        return load(*args)
+    except MALFORMED as e:
+        raise ValueError(f"{where}malformed content ({type(e).__name__}: {str(e)[:200]})") from None
 
 
 def require(m: dict, key: str, types, where: str = "", label: str | None = None):

@@ -9,7 +9,7 @@ the packed body, so a flipped bit anywhere is an error, never a wrong value.
 Recovery (DESIGN principle 5, "lose nothing"): :func:`save` writes a temp file, fsyncs it and
 ``os.replace``-s it over the target, so a crash leaves the old snapshot or the new one, never half of one.
 :func:`restore_latest` takes the newest ``replay-<n>.msgpack`` in a directory (``n``: the caller's count,
-the replay's added steps); a corrupt one is an error naming the file, unless the caller allows falling
+the replay's added steps); a corrupt one (any malformed content: always a ValueError) is an error naming the file, unless the caller allows falling
 back to an older one, and then the corrupt file is kept aside (renamed ``*.corrupt``) and reported. Given
 the caller's own count of what it had added, the report says how many steps and episodes were added after
 the snapshot and are lost.
@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from .codec import seal, unseal
+from .codec import malformed_as_value_error, seal, unseal
 
 SNAPSHOT_VERSION = 1
 NAME = re.compile(r"^replay-(\d+)\.msgpack$")
@@ -38,7 +38,13 @@ def encode(state: dict) -> bytes:
 def decode(data: bytes, where: str = "replay snapshot: ") -> dict:
     """The state dict in snapshot bytes, after checking magic, kind, version and checksum (a ValueError
     naming ``where`` and the field otherwise). The state itself is the loader's to check."""
-    return unseal(data, "snapshot", SNAPSHOT_VERSION, where)
+    return malformed_as_value_error(where, unseal, data, "snapshot", SNAPSHOT_VERSION, where)
+
+
+def load_state(load_state_dict, state: dict, where: str):
+    """``load_state_dict(state, where)``, where malformed content of any kind is a ValueError naming ``where``
+    (a body with a valid checksum can still hold anything: sizes that overflow, a bool for an int, ...)."""
+    return malformed_as_value_error(where, load_state_dict, state, where)
 
 
 # --- files --------------------------------------------------------------------------------------------
@@ -84,7 +90,7 @@ def read(path) -> dict:
 
 def load(target, path) -> None:
     """``target.load_state_dict`` with the state in ``path``; errors name the file."""
-    target.load_state_dict(read(path), where=where_of(path))
+    load_state(target.load_state_dict, read(path), where_of(path))
 
 
 def snapshot_files(directory) -> list[tuple[int, Path]]:

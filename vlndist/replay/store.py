@@ -294,8 +294,8 @@ class EpisodeStore:
             fail("instr_id", f"expected {n} non-empty strings")
         ring = require(state, "ring", int, where, f"{name}.ring")
         head = require(state, "head", int, where, f"{name}.head")
-        if ring < max(n, 1) or ring != _pow2(ring):
-            fail("ring", f"{ring} is not a power of two >= {n}")
+        if ring < max(n, 1) or ring != _pow2(ring) or ring > max(64, _pow2(self.capacity)):
+            fail("ring", f"{ring} is not a power of two >= {n} (and at most the capacity's)")
         if not 0 <= head < ring:
             fail("head", f"{head} outside the ring of {ring}")
         states = _load_states(state.get("states"), T, ids, where, name)
