@@ -97,3 +97,37 @@ def test_contrastive_needs_an_alignment_model():
     cfg = load_config("synthetic_ast_bc", ["phases=[{algo: contrastive, updates: 1}]", "time_budget_s=0"])
     with pytest.raises(ValueError, match="alignment"):
         train(cfg, None, quiet=True)
+
+
+@pytest.mark.slow
+def test_pretraining_lifts_pair_accuracy_and_the_tables_print(tmp_path):
+    """Contrastive pre-training on the synthetic world: the alignment accuracy on val_seen pairs rises from
+    the untrained model's, and the tables' script prints Tables 4 and 5 and writes the picture."""
+    import subprocess
+    import sys
+
+    from learner.config import load_config
+    from learner.local import train
+    from vlndist.agent import Agent
+    from vlndist.eval.alignment import pair_accuracy
+
+    small = ("{tracker: ast, hidden: 32, word_dim: 16, attn_dim: 16, cand_dim: 16, pose_dim: 16, head_hidden: 16, "
+             "alignment: true, alignment_dim: 32}")
+    cfg = load_config("synthetic_ast_bc", ["envs=16", "batch_episodes=32", "eval_splits=[val_seen]", "time_budget_s=0",
+                                           f"model_config={small}", "phases=[{algo: contrastive, updates: 150}]",
+                                           "eval_every=150", "lr=0.003"])
+    from learner.setup import prepare_run
+
+    initial = prepare_run(cfg, tmp_path / "init")
+    train(cfg, tmp_path / "run", quiet=True)
+    trained = Agent.load(tmp_path / "run" / "phases" / "01-contrastive")
+    fo = trained.meta.get("feature_options")
+    after = pair_accuracy(trained.policy, trained.vocab, trained.data_dir, "val_seen", fo, seed=0, limit=300)
+    before = pair_accuracy(initial.policy, initial.vocab, trained.data_dir, "val_seen", fo, seed=0, limit=300)
+    assert after["n_positive"] == 300 and after["n_negative"] > 250
+    assert after["all"] >= before["all"] + 0.07, (before, after)
+    out = subprocess.run([sys.executable, "-m", "benchmarks.alignment_tables", "--checkpoint", str(tmp_path / "run"),
+                          "--split", "val_seen", "--seeds", "0", "1", "--limit", "100", "--picture",
+                          str(tmp_path / "pairs.png")], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "Table 4" in out.stdout and "Table 5" in out.stdout and (tmp_path / "pairs.png").stat().st_size > 5000

@@ -281,3 +281,17 @@ def tree_k_curve(path: Path, ks: Sequence, sr: Sequence, tl: Sequence, title: st
     ax.legend(h1 + h2, ["SR", "TL"], fontsize=8, loc="lower right")
     ax.set_title(title or "SR and TL against the filter k", fontsize=9)
     return _save(fig, path)
+
+
+def pair_scatter(path: Path, xy: np.ndarray, label: np.ndarray, title: str = "") -> Path:
+    """Points ``xy`` (n, 2) of aligned (``label`` 1) and misaligned (0) viewpoint-instruction pairs, e.g. the
+    joint representation's first two principal components."""
+    fig, ax = plt.subplots(figsize=(5, 4.5))
+    for lab, name, color in ((1, "aligned (on the gold path)", "tab:green"), (0, "misaligned (>= 2 m off it)", "tab:red")):
+        sel = np.asarray(label) == lab
+        ax.scatter(xy[sel, 0], xy[sel, 1], s=6, alpha=0.5, c=color, label=f"{name}: {int(sel.sum())}")
+    ax.set_xlabel("PC 1")
+    ax.set_ylabel("PC 2")
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
+    return _save(fig, path)
