@@ -152,3 +152,48 @@ def test_failure_modes_of_gold_walks_on_the_synthetic_world(world):
     assert stay["first_departure"]["1"]["failures"] == len(far)
     assert stay["fail_goal_room"] == pytest.approx(len(same_room) / len(eps))
     assert stay["fail_other_room"] == pytest.approx((len(far) - len(same_room)) / len(eps))
+
+
+# --- the sub-datasets of Table 3 ---------------------------------------------------------------------------
+def test_repeated_entities_counts_a_noun_twice_plurals_included():
+    nouns = frozenset({"door", "table", "kitchen"})
+    assert analysis.repeated_entities("Walk past the table and stop at the second table.", nouns)
+    assert analysis.repeated_entities("Go through the door, then through both doors.", nouns)
+    assert not analysis.repeated_entities("Walk past the table into the kitchen.", nouns)
+    assert not analysis.repeated_entities("walk walk walk", nouns)  # a repeated word that is no entity
+
+
+def test_sub_splits_against_hand_values(tmp_path):
+    """Four instructions: their membership by hand, and TL / SR / repeated-error rate pooled per subset."""
+    from conftest import write_world
+
+    from vlndist.data import DataDir
+
+    line = {v: (0, 2 * i, 1.5) for i, v in enumerate("abcdefghi")}
+    edges = list(zip("abcdefgh", "bcdefghi"))
+    long_path = list("abcdefgh")  # 7 steps: a long trajectory
+    episodes = [
+        {"scan": "s", "path_id": 1, "path": long_path, "heading": 0.0, "distance": 14.0,
+         "instructions": ["go to the kitchen then the other kitchen"]},  # 8 words, repeated entity
+        {"scan": "s", "path_id": 2, "path": list("abc"), "heading": 0.0, "distance": 4.0,
+         "instructions": ["walk ahead and stop by the old bed near here now please"]},  # 12 words (the longest)
+        {"scan": "s", "path_id": 3, "path": list("ab"), "heading": 0.0, "distance": 2.0,
+         "instructions": ["stop", "turn left at the stairs"]},
+    ]
+    data = DataDir(write_world(tmp_path / "w", "s", line, edges, {"val_seen": episodes}))
+    eps = data.episodes("val_seen")
+    assert [e.instr_id for e in eps] == ["1_0", "2_0", "3_0", "3_1"]
+    records = [{"instr_id": "1_0", "tl": 14.0, "sr": 1.0, "repeated_errors": 0, "visited": 8},
+               {"instr_id": "2_0", "tl": 6.0, "sr": 0.0, "repeated_errors": 2, "visited": 6},
+               {"instr_id": "3_0", "tl": 2.0, "sr": 1.0, "repeated_errors": 0, "visited": 2},
+               {"instr_id": "3_1", "tl": 4.0, "sr": 0.0, "repeated_errors": 1, "visited": 4}]
+    out = analysis.sub_splits(data, "val_seen", records)
+    sub = out["subsets"]
+    assert sub["all"] == {"n": 4, "tl": 6.5, "sr": 0.5, "repeated_error_rate": 3 / 20}
+    assert sub["repeated_entities"]["n"] == 1 and sub["repeated_entities"]["tl"] == 14.0
+    assert sub["long_trajectories"] == {"n": 1, "tl": 14.0, "sr": 1.0, "repeated_error_rate": 0.0}
+    # the longest 20% of 4 instructions: the single longest (12 words)
+    assert out["long_instruction_words"] == 12 and sub["long_instructions"]["n"] == 1
+    assert sub["long_instructions"]["repeated_error_rate"] == pytest.approx(2 / 6)
+    table = analysis.format_sub_splits(out)
+    assert "| long_trajectories | 1 | 14.000 | 1.000 | 0.000 |" in table

@@ -297,7 +297,7 @@ def test_per_house_and_failure_modes_on_the_synthetic_test_split(run, tiny, tmp_
     test = DataDir(world).episodes("test")
     assert test and all(e.distance is None for e in test)  # the R2R test format: no gold in the annotations
     out = tmp_path / "test"
-    assert eval_main(["--checkpoint", str(run), "--split", "test", "--per-house", "--failure-modes",
+    assert eval_main(["--checkpoint", str(run), "--split", "test", "--per-house", "--failure-modes", "--sub-splits",
                       "--pictures", "0", "--out", str(out)]) == 0
     stdout = capsys.readouterr().out
     assert (world / "annotations" / "R2R_test.json").read_bytes() == before
@@ -310,6 +310,9 @@ def test_per_house_and_failure_modes_on_the_synthetic_test_split(run, tiny, tmp_
     summary, _ = score_results(gold, "test", parse_results((out / "results.json").read_bytes(), "results"))
     assert summary["sr"] == pytest.approx(m["sr"]) and summary["ne"] == pytest.approx(m["ne"])
 
+    sub = json.loads((out / "sub_splits.json").read_text())["subsets"]
+    assert sub["all"]["n"] == len(test) and sub["all"]["sr"] == pytest.approx(m["sr"])
+    assert sub["all"]["tl"] == pytest.approx(m["tl"]) and "| long_instructions |" in stdout
     houses = {e.scan for e in test}
     ph = json.loads((out / "per_house.json").read_text())
     assert {r["scan"] for r in ph["houses"]} == houses and ph["n_houses"] == len(houses) > 1

@@ -6,6 +6,9 @@
 - :func:`failure_modes`: the move at which each episode first leaves the gold path, and in a synthetic world
   (``world.json``) whether a failure ends in the goal's room and whether the view of the gold first move
   shows an object of another room (the only cue of where an exit is that a view carries);
+- :func:`sub_splits`: TL, SR and the repeated-error rate on the three sub-datasets of "11-777 Vision Language
+  Navigation R2R" (external memory, contrastive alignment and DAgger), Table 3: repeated entities, long
+  trajectories, long instructions;
 - :func:`with_test_gold`: a scratch copy of a synthetic world whose test split has its gold paths back, so
   the test houses can be scored.
 
@@ -25,6 +28,12 @@ from .. import metrics
 from ..data import DataDir
 
 DEPARTURE_BUCKETS = ("1", "2", "3", "4", "5", "6+", "never")
+# words naming places an instruction mentions, beside the object names of the data's own annotations
+ROOM_WORDS = frozenset("""bathroom bedroom closet corridor den dining door doorway entrance entryway foyer garage
+hall hallway kitchen landing laundry living lobby lounge office pantry patio porch room stair stairs staircase
+steps terrace toilet balcony deck gym library""".split())
+LONG_TRAJECTORY_STEPS = 6  # "trajectories longer than 6 steps"
+LONG_INSTRUCTION_FRACTION = 0.2  # "the top 20% longest instructions"
 
 
 # --- the test split's gold paths ------------------------------------------------------------------------
@@ -84,6 +93,75 @@ def per_house(data: DataDir, split: str, records: list[dict]) -> dict:
             "sr": sum(sum(v) for v in by.values()) / len(records),
             "house_sd": sd, "house_min": min(srs), "house_max": max(srs),
             "se_of_mean": None if sd is None else sd / math.sqrt(len(rows)), "houses": rows}
+
+
+# --- the sub-datasets of Table 3 ---------------------------------------------------------------------------
+def noun_vocabulary(data: DataDir, scans) -> frozenset[str]:
+    """The words that count as entities: every token of the object names annotated in ``scans`` (the
+    ``objects/`` files; none when the directory has no annotations) and :data:`ROOM_WORDS`."""
+    from ..data.features import object_vocabulary
+
+    objects = data.root / "objects"
+    words = set(ROOM_WORDS)
+    if objects.is_dir():
+        for token in object_vocabulary(objects, scans, dim=10**6):
+            words.update(w for w in token.replace("#", " ").split() if w.isalpha() and len(w) > 2)
+    return frozenset(words)
+
+
+def _words(text: str) -> list[str]:
+    return [w for w in "".join(c.lower() if c.isalpha() else " " for c in text).split()]
+
+
+def repeated_entities(instruction: str, nouns: frozenset[str]) -> bool:
+    """Whether a noun of ``nouns`` occurs at least twice in the instruction (a plural counts as its
+    singular: ``doors`` is ``door``)."""
+    seen = set()
+    for w in _words(instruction):
+        w = w if w in nouns else w[:-1] if w.endswith("s") and w[:-1] in nouns else None
+        if w is None:
+            continue
+        if w in seen:
+            return True
+        seen.add(w)
+    return False
+
+
+def sub_splits(data: DataDir, split: str, records: list[dict]) -> dict:
+    """TL, SR and the repeated-error rate of the scored ``records`` on the whole split and on its three
+    sub-datasets (Table 3): ``repeated_entities`` (an entity noun occurring at least twice, see
+    :func:`repeated_entities`), ``long_trajectories`` (gold paths of more than 6 steps) and
+    ``long_instructions`` (the longest 20% of the split's instructions by word count, ties included).
+    Membership depends on the episodes only, so two agents are compared on the same instructions."""
+    if not records:
+        raise ValueError(f"sub-splits of split {split!r}: no scored episodes")
+    episodes = {e.instr_id: e for e in data.episodes(split)}
+    eps = [episodes[r["instr_id"]] for r in records]
+    nouns = noun_vocabulary(data, sorted({e.scan for e in eps}))
+    lengths = sorted((len(_words(e.instruction)) for e in episodes.values()), reverse=True)
+    cut = lengths[max(0, math.ceil(LONG_INSTRUCTION_FRACTION * len(lengths)) - 1)]
+    members = {"all": [True] * len(eps),
+               "repeated_entities": [repeated_entities(e.instruction, nouns) for e in eps],
+               "long_trajectories": [len(e.path) - 1 > LONG_TRAJECTORY_STEPS for e in eps],
+               "long_instructions": [len(_words(e.instruction)) >= cut for e in eps]}
+    out = {"split": split, "n": len(records), "long_instruction_words": cut, "subsets": {}}
+    for name, inside in members.items():
+        rs = [r for r, m in zip(records, inside) if m]
+        visited = sum(r.get("visited", 0) for r in rs)
+        out["subsets"][name] = {
+            "n": len(rs), "tl": sum(r["tl"] for r in rs) / len(rs) if rs else None,
+            "sr": sum(r["sr"] for r in rs) / len(rs) if rs else None,
+            "repeated_error_rate": sum(r.get("repeated_errors", 0) for r in rs) / visited if visited else None}
+    return out
+
+
+def format_sub_splits(result: dict) -> str:
+    """The table of :func:`sub_splits`."""
+    lines = [f"sub-datasets ({result['split']}; long instructions: >= {result['long_instruction_words']} words)", "",
+             "| subset | instructions | TL | SR | repeated-error rate |", "|---|---|---|---|---|"]
+    for name, r in result["subsets"].items():
+        lines.append(f"| {name} | {r['n']} | {_num(r['tl'])} | {_num(r['sr'])} | {_num(r['repeated_error_rate'])} |")
+    return "\n".join(lines)
 
 
 def _num(x) -> str:

@@ -148,6 +148,9 @@ def _run_eval(args, source, data_dir: Path, gold_from_world: bool = False) -> in
     if args.failure_modes:
         analyses["failure_modes"] = analysis.failure_modes(ev.data, args.split, result.trajectories)
         print("\n" + analysis.format_failure_modes(analyses["failure_modes"]))
+    if args.sub_splits:
+        analyses["sub_splits"] = analysis.sub_splits(ev.data, args.split, records)
+        print("\n" + analysis.format_sub_splits(analyses["sub_splits"]))
     for name, value in analyses.items():
         (out / f"{name}.json").write_text(json.dumps(value, indent=1) + "\n")
     pictures = episode_pictures(ev.data, args.split, result.trajectories, records, out, args.pictures)
@@ -240,6 +243,9 @@ def _add_arguments(e: argparse.ArgumentParser) -> None:
     e.add_argument("--failure-modes", action="store_true",
                    help="also where the episodes first leave the gold path (with room-level failures in a "
                         "synthetic world): failure_modes.json")
+    e.add_argument("--sub-splits", action="store_true",
+                   help="also TL, SR and the repeated-error rate on the repeated-entity, long-trajectory (> 6 "
+                        "steps) and long-instruction (longest 20%%) sub-datasets: sub_splits.json")
     e.add_argument("--seed", type=int, default=0, help="seed of the forced-error choices")
     e.add_argument("--batch", type=int, default=64, help="envs stepped together (default: %(default)s)")
     e.add_argument("--out", help="output directory (default: RUN/eval/<split>-<time>)")
