@@ -12,45 +12,73 @@ picture of the pairs' joint embeddings (Figure 9).
 
 from __future__ import annotations
 
-import argparse
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
-from vlndist.agent import Agent
-from vlndist.eval.alignment import next_step_similarity, pair_accuracy, pair_picture
+if __package__:
+    from . import harness
+else:  # python benchmarks/alignment_tables.py
+    import harness
+
+QUICK = {"seeds": [0], "limit": 20}
+
+
+def quick_run(out: Path) -> Path:
+    """A few contrastive updates of a tiny AST with an alignment model on the tiny world (the code path only)."""
+    from learner.local import train
+
+    cfg = harness.config("synthetic_ast_bc.yaml", [
+        "envs=4", "batch_episodes=4", "feature_dim=32", "time_budget_s=0", "eval_splits=[val_seen]", "eval_every=2",
+        "eval_limit=4", "phases=[{algo: contrastive, updates: 2}]",
+        "model_config={tracker: ast, hidden: 16, word_dim: 16, angle_dim: 16, pose_dim: 8, attn_dim: 8, cand_dim: 8, "
+        "head_hidden: 8, alignment: true, alignment_dim: 8}"], quick=True)
+    train(cfg, out, quiet=True)
+    return out
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True)
+    p = harness.parser(__doc__)
+    p.add_argument("--checkpoint", help="run directory (required unless --quick)")
     p.add_argument("--data")
     p.add_argument("--split", default="val_unseen")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--limit", type=int, default=0, help="first N instructions of the split (0: all)")
     p.add_argument("--picture", help="PNG of the pairs' joint embeddings (PCA)")
-    args = p.parse_args(argv)
+    args = harness.parse(p, argv, quick=QUICK)
+    from vlndist.agent import Agent
+    from vlndist.eval.alignment import next_step_similarity, pair_accuracy, pair_picture
+
     t0 = time.time()
-    agent = Agent.load(args.checkpoint, data=args.data)
-    if agent.data_dir is None:
-        raise SystemExit("no data directory: pass --data DIR")
-    fo = agent.meta.get("feature_options")
-    runs = [pair_accuracy(agent.policy, agent.vocab, agent.data_dir, args.split, fo, seed=s, limit=args.limit)
-            for s in args.seeds]
-    print(f"Table 4: alignment accuracy on {args.split} ({runs[0]['n_positive']} positive, "
-          f"{runs[0]['n_negative']} negative pairs per seed; seeds {args.seeds})")
-    print(f"{'pairs':<10}" + "".join(f"{'seed ' + str(s):>10}" for s in args.seeds) + f"{'mean':>10}{'SE':>8}")
-    for key in ("positive", "negative", "all"):
-        vals = np.array([r[key] for r in runs])
-        se = vals.std(ddof=1) / np.sqrt(len(vals)) if len(vals) > 1 else float("nan")
-        print(f"{key:<10}" + "".join(f"{v:>10.3f}" for v in vals) + f"{vals.mean():>10.3f}{se:>8.3f}")
-    sim = next_step_similarity(agent.policy, agent.vocab, agent.data_dir, args.split, fo, limit=args.limit)
-    print(f"\nTable 5: cosine similarity of the joint embedding with the next viewpoint ({sim['steps']} path steps)")
-    print(f"correct move {sim['correct']:.3f}   wrong moves {sim['wrong']:.3f}   "
-          f"correct higher at {100 * sim['correct_higher']:.1f}% of steps")
-    if args.picture:
-        pair_picture(args.picture, runs[0]["joint"], runs[0]["label"], f"{args.split}: joint embeddings (PCA)")
-        print(f"\nFigure 9: {args.picture}")
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.checkpoint is None:
+            if not args.quick:
+                p.error("--checkpoint RUN is required (or --quick)")
+            args.checkpoint, args.split = str(quick_run(Path(tmp) / "run")), "val_seen"
+        agent = Agent.load(args.checkpoint, data=args.data)
+        if agent.data_dir is None:
+            p.error("no data directory: pass --data DIR")
+        fo = agent.meta.get("feature_options")
+        runs = [pair_accuracy(agent.policy, agent.vocab, agent.data_dir, args.split, fo, seed=s, limit=args.limit)
+                for s in args.seeds]
+        rows = []
+        for key in ("positive", "negative", "all"):
+            vals = np.array([r[key] for r in runs])
+            se = vals.std(ddof=1) / np.sqrt(len(vals)) if len(vals) > 1 else float("nan")
+            rows.append([key, *(f"{v:.3f}" for v in vals), f"{vals.mean():.3f}", f"{se:.3f}"])
+        harness.print_table(["pairs", *(f"seed {s}" for s in args.seeds), "mean", "SE"], rows,
+                            f"Table 4: alignment accuracy on {args.split} ({runs[0]['n_positive']} positive, "
+                            f"{runs[0]['n_negative']} negative pairs per seed)")
+        sim = next_step_similarity(agent.policy, agent.vocab, agent.data_dir, args.split, fo, limit=args.limit)
+        harness.print_table(["next viewpoint", "cosine similarity"],
+                            [["correct move", f"{sim['correct']:.3f}"], ["wrong moves (mean)", f"{sim['wrong']:.3f}"],
+                             ["steps where correct > wrong", f"{sim['correct_higher']:.3f}"]],
+                            f"Table 5: cosine similarity of the joint embedding ({sim['steps']} path steps)")
+        if args.picture:
+            pair_picture(args.picture, runs[0]["joint"], runs[0]["label"], f"{args.split}: joint embeddings (PCA)")
+            print(f"\nFigure 9: {args.picture}")
     print(f"\nwall time {time.time() - t0:.1f} s")
     return 0
 
