@@ -8,6 +8,9 @@ proxy_location: EveryNode
 http_options:
   host: 127.0.0.1   # loopback unless told otherwise
   port: 8000
+  request_timeout_s: 30      # a request not answered within it: 408 (a whole /v1/navigate episode included)
+  keep_alive_timeout_s: 5    # close a connection idle this long after a response (Ray's default 90; behind a
+                             # load balancer keep it above the balancer's idle timeout)
 applications:
   - name: vlndist
     route_prefix: /
@@ -21,3 +24,6 @@ applications:
       max_batch_size: 32                 # @serve.batch; 1 turns batching off
       batch_wait_timeout_s: 0.002
       torch_threads: 1
+      body_timeout_s: 10                 # a body must arrive whole within it, else 408
+      max_ongoing_requests: 128          # requests one replica runs at once
+      max_queued_requests: 256           # requests waiting for a replica; over it: 503

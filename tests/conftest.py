@@ -143,14 +143,16 @@ class Client:
 
 
 class Server(Client):
-    """An ASGI app served by uvicorn on a free loopback port, in a thread, and a :class:`Client` of it."""
+    """An ASGI app served by uvicorn on a free loopback port, in a thread, and a :class:`Client` of it;
+    ``config``: more ``uvicorn.Config`` arguments (the connection limits ``vlndist serve`` passes)."""
 
-    def __init__(self, app, token: str | None = None):
+    def __init__(self, app, token: str | None = None, config: dict | None = None):
         import uvicorn
 
         self.port = free_port()
         super().__init__(f"http://127.0.0.1:{self.port}", token)
-        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
+        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning",
+                                                    **(config or {})))
         self.thread = threading.Thread(target=self.server.run, daemon=True)
         self.thread.start()
         deadline = time.time() + 20

@@ -310,7 +310,8 @@ def test_each_bad_input_is_a_4xx_naming_the_field(server, episode):
         assert err["field"] == field and field in err["message"], (field, err)
     raw_cases = [(b"{not json", "application/json", 400, "body"), (b"", "application/json", 400, "body"),
                  (b"\xc1\xc1", "application/msgpack", 400, "body"), (b"scan=x", "text/plain", 415, "content-type"),
-                 (b"[" * 100000 + b"]" * 100000, "application/json", 400, "body"),
+                 (b"[" * 5000 + b"]" * 5000, "application/json", 400, "body"),  # nested too deep
+                 (b"[" * 100000 + b"]" * 100000, "application/json", 413, "body"),  # more arrays than any request
                  (b" " * (1 << 20) + b"{}", "application/json", 413, "body")]
     for raw, ctype, status, field in raw_cases:
         r = server.call("POST", "/v1/navigate", raw=raw, headers={"Content-Type": ctype})

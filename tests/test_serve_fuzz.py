@@ -8,39 +8,44 @@ ill-typed or hostile ones (wrong types, NaN / infinities / huge numbers, empty, 
 lone surrogates, nested junk, missing and extra fields), sent as JSON or msgpack; plus random bytes as
 msgpack / JSON bodies, tampered states and genuinely signed states with corrupted payloads (a bug in the
 replay of a state must be a 4xx too). The property: every answer is < 500, and afterwards ``/healthz``
-answers, a valid call still succeeds and ``/metrics`` has counted no 5xx.
+answers, a valid call still succeeds and ``/metrics`` has counted no 5xx. And hostile bodies under the 4 MiB
+cap (millions of empty arrays) sent to ``vlndist serve`` with its default limits while another thread times
+``/healthz``: refused (4xx) within 3 s each, ``/healthz`` p99 under 100 ms meanwhile.
 
 Bounded and reproducible: ``derandomize=True``, no example database, ``max_examples`` per test (150 by
-default; ``VLNDIST_FUZZ_EXAMPLES`` overrides it)."""
+default; ``VLNDIST_FUZZ_EXAMPLES`` overrides it), every test under a time limit (pytest-timeout), every
+request with a timeout, and loopback only: the servers bind 127.0.0.1 and nothing else is called."""
 
 from __future__ import annotations
 
 import json
 import os
+import threading
+import time
+from argparse import Namespace
 
 import msgpack
 import numpy as np
 import pytest
+import requests
 
 hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from test_serve import (  # noqa: E402,F401  (the fixtures are used by name)
-    DIM,
-    SECRET,
-    episode,
-    monkeypatch_module,
-    robot_body,
-    run_dir,
-    server,
-    start_body,
-    world,
-)
+import test_serve  # noqa: E402
+from conftest import Server  # noqa: E402
+from test_serve import DIM, SECRET, TOKEN, robot_body, start_body  # noqa: E402
+
 from vlndist.data import DataDir  # noqa: E402
 from vlndist.serve.state import StateCodec  # noqa: E402
 
+# tests/test_serve.py's module fixtures, used by name: the world, its episode, the run, its server
+world, episode, run_dir, server = test_serve.world, test_serve.episode, test_serve.run_dir, test_serve.server
+monkeypatch_module = test_serve.monkeypatch_module
+
 EXAMPLES = int(os.environ.get("VLNDIST_FUZZ_EXAMPLES", "150"))
+pytestmark = pytest.mark.timeout(max(180, 2 * EXAMPLES))  # seconds per test, server start included
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None, print_blob=True,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                        HealthCheck.filter_too_much])
@@ -161,6 +166,7 @@ class Known:
 
 @pytest.fixture(scope="module")
 def known(world, server, episode) -> Known:
+    assert server.server.config.host == "127.0.0.1" and server.url.startswith("http://127.0.0.1:")  # loopback only
     return Known(world, server, episode)
 
 
@@ -364,3 +370,75 @@ def test_fuzz_concurrent_mixed_instructions(server, known, episode):
 
     prop()
     still_alive(server, episode)
+
+
+# --- hostile bodies against the default limits ----------------------------------------------------------
+HEALTHZ_CALLS = 50  # at least this many /healthz timings during the hostile requests
+HOSTILE_ROUNDS = 5  # hostile requests, one after the other
+HOSTILE = {
+    "msgpack": lambda: (msgpack.packb({"instruction": "go", "observation": {"pano": [[]] * 4_000_000,
+                                                                            "candidates": []}}),
+                        "application/msgpack"),
+    "json": lambda: (b'{"instruction":"go","observation":{"candidates":[],"pano":[' + b"[]," * 1_300_000
+                     + b"[]]}}", "application/json"),
+}
+
+
+@pytest.fixture(scope="module")
+def served(run_dir, monkeypatch_module):
+    """``vlndist serve`` with every default: the 4 MiB body cap and the connection limits it passes uvicorn."""
+    from vlndist.serve.app import DEFAULT_MAX_BODY
+    from vlndist.serve.cli import DEFAULTS, build_local_app, server_options
+
+    monkeypatch_module.setenv("VLNDIST_API_TOKEN", TOKEN)
+    monkeypatch_module.setenv("VLNDIST_STATE_SECRET", SECRET)
+    args = Namespace(checkpoint=str(run_dir), model_uri=None, data=None, max_body_bytes=DEFAULT_MAX_BODY,
+                     max_batch_size=32, batch_wait_ms=2.0, torch_threads=None, **DEFAULTS)
+    app = build_local_app(args)
+    s = Server(app, token=TOKEN, config=server_options(args, app))
+    assert s.server.config.host == "127.0.0.1"  # loopback only
+    yield s
+    s.stop()
+
+
+@pytest.mark.parametrize("encoding", sorted(HOSTILE))
+def test_hostile_body_is_refused_fast_and_healthz_stays_fast(served, encoding):
+    """``pano = [[]] * 4_000_000`` (msgpack; 1.3 million in JSON): under the body cap, and it used to take
+    seconds of decoding and validation on the event loop, stalling every other request."""
+    raw, ctype = HOSTILE[encoding]()
+    assert len(raw) <= 4 << 20
+    timings, stop, failures = [], threading.Event(), []
+
+    def probe():
+        session = requests.Session()
+        while not stop.is_set() or len(timings) < HEALTHZ_CALLS:
+            t0 = time.perf_counter()
+            r = session.get(served.url + "/healthz", timeout=10)
+            timings.append(time.perf_counter() - t0)
+            if r.status_code != 200:
+                failures.append(r.status_code)
+            time.sleep(0.005)
+
+    prober = threading.Thread(target=probe, daemon=True)
+    prober.start()
+    time.sleep(0.1)
+    refusals, session = [], requests.Session()
+    headers = {"Content-Type": ctype, "Authorization": f"Bearer {TOKEN}"}
+    try:
+        for _ in range(HOSTILE_ROUNDS):
+            t0 = time.perf_counter()
+            r = session.post(served.url + "/v1/act", data=raw, headers=headers, timeout=30)
+            refusals.append((time.perf_counter() - t0, r.status_code, r.content[:200]))
+    finally:
+        stop.set()
+        prober.join(30)
+    lat = np.array(timings) * 1000
+    p50, p99 = np.percentile(lat, 50), np.percentile(lat, 99)
+    print(f"hostile {encoding} body ({len(raw)} bytes): refused {[s for _, s, _ in refusals]} in "
+          f"{max(t for t, _, _ in refusals):.3f} s at most; /healthz x{len(lat)}: p50 {p50:.1f} ms, "
+          f"p99 {p99:.1f} ms, max {lat.max():.1f} ms")
+    assert all(400 <= status < 500 for _, status, _ in refusals), refusals
+    assert max(t for t, _, _ in refusals) < 3.0, refusals
+    assert not failures and len(lat) >= HEALTHZ_CALLS
+    assert p99 < 100, f"/healthz p99 {p99:.1f} ms during hostile requests"
+    assert ',status="5' not in served.call("GET", "/metrics").text

@@ -17,6 +17,7 @@ spec:
     http_options:
       host: 0.0.0.0
       port: 8000
+      request_timeout_s: 30   # 408 past it; keep_alive_timeout_s stays Ray's 90 s, above a load balancer's idle timeout
     applications:
       - name: vlndist
         route_prefix: /

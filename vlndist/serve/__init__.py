@@ -7,6 +7,8 @@ process (:mod:`vlndist.serve.cli`) or by Ray Serve (:mod:`vlndist.serve.ray_app`
 - :mod:`.batching`: the in-process dynamic batcher (Ray Serve uses ``@serve.batch`` instead);
 - :mod:`.state`: the client-held ``/v1/act`` state, msgpack signed with HMAC-SHA256;
 - :mod:`.schemas`: request bodies (pydantic) and the field-naming validation errors;
+- :mod:`.transport`: the connection limits ``vlndist serve`` gives uvicorn (head deadline and size cap,
+  keep-alive, concurrency);
 - :mod:`.metrics`: Prometheus metrics with ``prometheus_client`` (requests, latency, batch sizes, errors by kind);
 - :mod:`.loading`: a run directory or an MLflow model URI -> a policy source and an engine, without
   unpickling anything.

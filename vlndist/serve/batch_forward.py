@@ -5,12 +5,11 @@ A batch of :class:`Decision` rows (each one observation, one instruction, one re
 history sizes (:func:`concat_inputs`), instructions come from an LRU cache of encoded rows (encoded in one
 batched call when missing), recurrent states are stacked. This is what ``@serve.batch`` and the in-process
 batcher feed. :func:`pack_state` / :func:`unpack_state` carry a row's recurrent state in the ``/v1/act``
-state; :func:`softmax` and :func:`finite` turn a row's logits into what the answers report.
+state; :func:`scores_and_probabilities` turns a row's logits into what the answers report.
 """
 
 from __future__ import annotations
 
-import math
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, fields
@@ -20,6 +19,8 @@ import torch
 
 from ..models import InputBuilder, Language, StepInputs
 from ..models.inputs import candidate_width
+
+MAX_STATE_ABS = 1e6  # a recurrent state value past this is not one the policy made (LSTM cells grow by < 1 a step)
 
 # StepInputs fields with a padded dim 1 (candidates, tree nodes, history) and their pad values
 _PAD = {"cand_feat": 0.0, "cand_angle": 0.0, "cand_mask": False, "stop_mask": False, "cand_node": 0,
@@ -118,8 +119,14 @@ def unpack_state(obj, template):
     if isinstance(template, torch.Tensor):
         if not isinstance(obj, dict) or list(obj.get("shape", ())) != list(template.shape):
             raise ValueError("recurrent state has the wrong shape")
-        arr = np.frombuffer(obj["f32"], dtype=np.float32).reshape(template.shape)
-        return torch.from_numpy(arr.copy()).to(template.dtype)
+        if not isinstance(obj.get("f32"), bytes):
+            raise ValueError("recurrent state values are not float32 bytes")
+        arr = np.frombuffer(obj["f32"], dtype=np.float32)
+        if arr.size != template.numel():
+            raise ValueError("recurrent state has the wrong size")
+        if not np.isfinite(arr).all() or np.abs(arr).max(initial=0.0) > MAX_STATE_ABS:
+            raise ValueError(f"recurrent state holds NaN, infinite or out-of-range values (|x| > {MAX_STATE_ABS:g})")
+        return torch.from_numpy(arr.reshape(template.shape).copy()).to(template.dtype)
     if isinstance(template, (tuple, list)):
         if not isinstance(obj, list) or len(obj) != len(template):
             raise ValueError("recurrent state has the wrong structure")
@@ -134,9 +141,19 @@ def softmax(x: np.ndarray) -> np.ndarray:
     return z / z.sum()
 
 
-def finite(v: float) -> float | None:
-    """``v``, or None where it is not finite (JSON has no infinity)."""
-    return float(v) if math.isfinite(v) else None
+def scores_and_probabilities(logits) -> tuple[list, list[float]]:
+    """The reported score and probability of each candidate, from the policy's logits of the valid candidates:
+    a float64 softmax over the finite ones. A candidate the policy rules out (-inf, as a vetoed STOP) gets
+    probability 0 and score None. NaN or +inf, or no finite logit at all, is a fault of the policy: a
+    RuntimeError (a 500), never a made-up distribution in a 200."""
+    x = np.asarray(logits, dtype=np.float64)
+    ok = np.isfinite(x)
+    if np.isnan(x).any() or np.isposinf(x).any() or not ok.any():
+        raise RuntimeError(f"the policy's logits are not usable (NaN, +inf or none finite): {x.tolist()[:16]}")
+    probs = np.zeros_like(x)
+    z = np.exp(x[ok] - x[ok].max())
+    probs[ok] = z / z.sum()
+    return [v if f else None for v, f in zip(x.tolist(), ok.tolist())], probs.tolist()
 
 
 class BatchForward:

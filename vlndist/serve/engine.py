@@ -25,11 +25,12 @@ from ..env.config import EnvConfig
 from ..env.world import World
 from ..models import InputBuilder, load_policy
 from .batch_forward import BatchForward, Decision, DecisionResult
-from .errors import ApiError, invalid
+from .errors import ApiError
 from .graph_episodes import GraphEpisodes
 from .metrics import Metrics
 from .robot import RobotEpisodes
-from .schemas import ActRequest, NavigateRequest
+from .schemas import ActRequest, NavigateRequest, check_act_shape
+from .state_payload import check_state
 from .validation import instruction_tokens
 
 
@@ -41,6 +42,21 @@ def fingerprint(policy_dir: Path) -> str:
             for chunk in iter(lambda: f.read(1 << 20), b""):
                 h.update(chunk)
     return h.hexdigest()[:16]
+
+
+def public_source(source: str | None) -> str | None:
+    """What ``/v1/model`` shows of where the model came from: a registry or run URI (``models:/...``,
+    ``runs:/...``) as given; of a path or any other URI only its last component (no server paths)."""
+    if not source or source.startswith(("models:/", "runs:/")):
+        return source
+    return source.rstrip("/").rsplit("/", 1)[-1] or None
+
+
+def _without_paths(options):
+    """Feature options with a file path (``path``) reduced to the file's name."""
+    if isinstance(options, dict) and isinstance(options.get("path"), str):
+        return {**options, "path": Path(options["path"]).name}
+    return options
 
 
 class Engine:
@@ -75,10 +91,10 @@ class Engine:
                "fingerprint": self.fingerprint}
         if full:
             out.update({"config": self.meta.get("config"), "feature_dim": self.policy.feature_dim,
-                        "feature_options": self.meta.get("feature_options"), "env": self.meta.get("env"),
+                        "feature_options": _without_paths(self.meta.get("feature_options")), "env": self.meta.get("env"),
                         "vocab_size": len(self.vocab), "max_instruction_tokens": self.vocab.max_length - 2,
-                        "mlflow_run": self.info.get("run_id"), "source": self.info.get("source"),
-                        "data": str(self.data.root), "scans": len(self.world.scans),
+                        "mlflow_run": self.info.get("run_id"), "source": public_source(self.info.get("source")),
+                        "data": self.data.root.name, "scans": len(self.world.scans),
                         "default_action_space": self.base_env.action_space, "default_max_steps": self.base_env.max_steps})
         return out
 
@@ -118,13 +134,12 @@ class Engine:
 
     async def act(self, req: ActRequest, payload: dict | None, decide) -> tuple[dict, dict | None]:
         """One decision; returns (answer, new state payload or None when the episode is over)."""
+        check_act_shape(req, later=payload is not None)
         if payload is None:
             episodes = self.robot if req.observation is not None else self.graph
             answer, new = await episodes.act_first(req, decide)
         else:
-            for name in ("instruction", "scan", "action_space", "max_steps"):
-                if getattr(req, name) is not None:
-                    raise invalid(name, "only on the first call: the state already holds it")
+            payload = check_state(payload, self.vocab, self.policy.feature_dim, self.forward.unpack_state)
             if payload.get("k") == "robot":
                 answer, new = await self.robot.act_next(req, payload, decide)
             elif payload.get("k") == "graph":

@@ -23,7 +23,7 @@ from ..data import DataDir, Episode
 from ..env.batch import BatchEnv
 from ..env.config import EnvConfig
 from ..env.world import World
-from .batch_forward import BatchForward, Decision, finite, pack_state, softmax
+from .batch_forward import BatchForward, Decision, pack_state, scores_and_probabilities
 from .errors import ApiError, invalid
 from .schemas import ActRequest, NavigateRequest
 from .validation import instruction_tokens, state_tokens
@@ -75,15 +75,15 @@ class GraphEpisodes:
         mask, cand, src = obs["action_mask"][0], obs["candidates"][0], obs["candidate_from_node"][0]
         stop, tvp = int(obs["stop_index"][0]), obs["tree_viewpoint"][0]
         valid = np.flatnonzero(mask[: len(logits)])
-        scores = np.where(np.isfinite(logits[valid]), logits[valid], -1e30)
-        probs = softmax(scores.astype(np.float64))
+        if not len(valid):
+            return stop, []
+        scores, probs = scores_and_probabilities(logits[valid])
         out = []
-        for i, p, s in zip(valid.tolist(), probs.tolist(), logits[valid].tolist()):
+        for i, p, s in zip(valid.tolist(), probs, scores):
             c = {"index": i, "stop": i == stop, "viewpoint": None if i == stop else str(ids[cand[i]]),
-                 "via": str(ids[tvp[src[i]]]) if tree and i != stop else None, "score": finite(s), "probability": p}
+                 "via": str(ids[tvp[src[i]]]) if tree and i != stop else None, "score": s, "probability": p}
             out.append(c)
-        action = int(valid[int(np.argmax(scores))]) if len(valid) else stop
-        return action, out
+        return int(valid[int(np.argmax(logits[valid]))]), out
 
     def walk(self, obs: dict, action: int) -> list[str]:
         """Viewpoints walked by ``action``: up the tree from the pointer to the via node y, then to x."""
@@ -130,25 +130,42 @@ class GraphEpisodes:
         payload = {"k": "graph", "scan": req.scan, "start": req.viewpoint, "h": float(req.heading or 0.0) % math.tau,
                    "tok": tokens[tokens != 0].tolist(), "sp": config.action_space, "ms": config.max_steps,
                    "a": [], "rs": None}
-        return await self._act(req, payload, decide)
+        return await self._act(req, payload, decide, first=True)
 
     async def act_next(self, req: ActRequest, payload: dict, decide) -> tuple[dict, dict | None]:
         if req.observation is not None:
             raise invalid("observation", "this episode runs on a graph the server knows (send viewpoint only)")
         return await self._act(req, payload, decide)
 
-    async def _act(self, req: ActRequest, payload: dict, decide) -> tuple[dict, dict | None]:
+    def replay(self, payload: dict, config: EnvConfig, first: bool = False) -> BatchEnv:
+        """A fresh env at the start of a (validated) state, its decisions stepped again; a 422 ``bad_state``
+        naming the field when the start is not served or a decision is not a valid move where it is made
+        (``first``: the payload is the request's own, so an unknown start names the request's field)."""
+        try:
+            env = self.start(payload["scan"], payload["start"], payload["h"], config)
+        except ApiError as e:
+            if first:
+                raise
+            field = {"scan": "state.scan", "viewpoint": "state.start"}.get(e.field, "state")
+            raise ApiError(422, "bad_state", f"{field}: {e.message.split(': ', 1)[-1]}", field) from None
+        for i, a in enumerate(payload["a"]):
+            try:
+                _, _, done, _ = env.step(np.array([int(a)], dtype=np.int64))
+            except ValueError as e:
+                raise ApiError(422, "bad_state", f"state.a[{i}]: not a valid move there ({e})", f"state.a[{i}]") from None
+            if done[0]:
+                raise ApiError(422, "bad_state", f"state.a[{i}]: the episode ends here, yet the state goes on",
+                               f"state.a[{i}]")
+        return env
+
+    async def _act(self, req: ActRequest, payload: dict, decide, first: bool = False) -> tuple[dict, dict | None]:
         try:
             config = self.env_config(payload["sp"], int(payload["ms"]))
             tokens = state_tokens(self.vocab, payload["tok"])
             key = _episode_key(payload)
             env = self.live.pop(key, None)  # this replica answered the previous call: continue its env
             if env is None:  # another replica did, or it was evicted: replay the decisions (deterministic)
-                env = self.start(payload["scan"], payload["start"], payload["h"], config)
-                for a in payload["a"]:
-                    _, _, done, _ = env.step(np.array([int(a)], dtype=np.int64))
-                    if done[0]:
-                        raise ValueError("the episode of this state is over")
+                env = self.replay(payload, config, first)
             state = self.forward.unpack_state(payload.get("rs"), tokens)
         except ApiError:
             raise

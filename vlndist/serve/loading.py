@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -119,6 +120,8 @@ def download_model(model_uri: str, download_dir: str | None = None) -> Path:
     try:
         return Path(mlflow.artifacts.download_artifacts(artifact_uri=model_uri, dst_path=dst)).resolve()
     except Exception as e:
+        if not download_dir:
+            shutil.rmtree(dst, ignore_errors=True)
         raise ValueError(f"--model-uri {model_uri}: cannot download the model: {e}") from None
 
 
@@ -153,6 +156,19 @@ def resolve_policy(checkpoint: str | None = None, model_uri: str | None = None, 
 
 def load_engine(checkpoint: str | None = None, model_uri: str | None = None, data: str | None = None,
                 download_dir: str | None = None) -> Engine:
-    """An engine for exactly one of ``checkpoint`` / ``model_uri``; ``data`` overrides the run's data dir."""
-    src = resolve_policy(checkpoint, model_uri, data, download_dir)
-    return Engine.load(src.policy_dir, src.data_dir, src.info)
+    """An engine for exactly one of ``checkpoint`` / ``model_uri``; ``data`` overrides the run's data dir.
+
+    A model URI is downloaded into ``download_dir`` or, by default, a temporary directory that is removed
+    once the engine is loaded, whether or not loading succeeds: the engine holds the policy in memory and
+    reads nothing more from the artifacts (the data directory is elsewhere: ``--data`` or the config's)."""
+    tmp = None
+    if model_uri is not None and download_dir is None:
+        tmp = download_dir = tempfile.mkdtemp(prefix="vlndist-model-")
+    try:
+        src = resolve_policy(checkpoint, model_uri, data, download_dir)
+        if tmp is not None and Path(tmp).resolve() in src.data_dir.resolve().parents:
+            raise ValueError(f"{model_uri}: the data directory is inside the downloaded artifacts; pass --data DIR")
+        return Engine.load(src.policy_dir, src.data_dir, src.info)
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)

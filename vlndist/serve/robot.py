@@ -15,7 +15,7 @@ import torch
 
 from ..env.config import EnvConfig
 from ..models import StepInputs
-from .batch_forward import BatchForward, Decision, finite, pack_state, softmax
+from .batch_forward import BatchForward, Decision, pack_state, scores_and_probabilities
 from .errors import ApiError, invalid
 from .schemas import ActRequest
 from .validation import client_observation, instruction_tokens, state_tokens
@@ -47,7 +47,7 @@ class RobotEpisodes:
             state = self.forward.unpack_state(payload.get("rs"), tokens)
             nodes, ptr, (target, h, e) = [list(n) for n in payload["nodes"]], int(payload["ptr"]), payload["pend"]
             nf = np.frombuffer(payload["nf"], dtype=np.float16).reshape(len(nodes), -1).astype(np.float32)
-        except (KeyError, TypeError, ValueError) as err:
+        except (KeyError, TypeError, ValueError, IndexError) as err:  # check_state has already refused these
             raise ApiError(422, "bad_state", f"state: unreadable ({err})", "state") from None
         # the tree rules of the env: a move to the pointer's parent or a child moves the pointer, else grows
         parent = nodes[ptr][1]
@@ -96,14 +96,13 @@ class RobotEpisodes:
                        key=t([0, payload["a"]], torch.int64), history=t(payload["hist"], torch.int64),
                        history_mask=t(np.ones(len(payload["hist"]), bool), torch.bool))
         res = await decide(Decision(x, tokens, state))
-        scores = np.where(np.isfinite(res.logits), res.logits, -1e30).astype(np.float64)
-        probs = softmax(scores)
-        action = int(np.argmax(scores))
+        scores, probs = scores_and_probabilities(res.logits)
+        action = int(np.argmax(res.logits))
         out = []
         for i in range(C):
             j = order.index(i) if i != stop else None
             out.append({"index": i, "stop": i == stop, "viewpoint": None if j is None else cands[j].id, "via": None,
-                        "score": finite(float(res.logits[i])), "probability": float(probs[i])})
+                        "score": scores[i], "probability": probs[i]})
         chosen = out[action]
         step = int(payload["a"])
         done = chosen["stop"] or step + 1 >= int(payload["ms"])
