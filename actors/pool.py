@@ -5,12 +5,14 @@ current request (its phase, its policy lag) and publishes weights.
 - ``lag/dropped_fragments`` (``lag/dropped_episodes``): fragments (episodes) acted by a policy more than
   ``max_policy_lag`` versions behind the learner, dropped (teacher data has no policy lag);
   ``rollout/dropped_phase_fragments``: fragments that came back after their phase ended;
-- ``workers/restarts``: rollout workers that died (killed, out of memory, an exception in ``collect``) and
-  were restarted; past ``max_worker_failures`` the run stops with an error naming that option.
+- ``workers/restarts``: rollout workers that died (killed, out of memory, an exception in ``collect``), or
+  hung (a ``collect`` call running past the sample timeout, ``sample_timeout_s``: killed), and were restarted;
+  past ``max_worker_failures`` the run stops with an error naming that option.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import time
 
@@ -42,12 +44,18 @@ class RolloutPool:
     """The rollout worker actors with one ``collect`` call in flight each. A failed call (the actor died
     or raised) is logged and counted, and the worker gets a new request: a process that died is restarted by
     Ray (``max_restarts=-1``), or, when Ray cannot, replaced by a new actor; a worker whose call raised is
-    replaced by a new actor at once."""
+    replaced by a new actor at once. A call still running ``sample_timeout`` seconds after it was submitted
+    (counted from when its worker answered first, so placing and building an actor is not counted) is a hung
+    worker: it is killed, replaced by a new actor and counted as a failure."""
 
-    def __init__(self, make, n: int, max_failures: int, say):
-        self.make, self.say, self.max_failures = make, say, max_failures
-        self.actors = [make(i) for i in range(n)]
+    def __init__(self, make, n: int, max_failures: int, say, sample_timeout: float = math.inf):
+        self.make, self.say, self.max_failures, self.sample_timeout = make, say, max_failures, sample_timeout
+        self.actors: list = [None] * n
+        self.built: list = [None] * n  # per worker: an ObjectRef that answers once it is built, then that time
+        for i in range(n):
+            self._new(i, make(i))
         self.inflight: dict = {}  # ObjectRef -> worker index
+        self.started: dict = {}  # ObjectRef -> when it was submitted
         self.incarnation: list = [None] * n
         self.consecutive = [0] * n  # deaths in a row with no fragment between
         self.restarting = [False] * n  # a failure was counted and the worker has not delivered since
@@ -55,19 +63,58 @@ class RolloutPool:
         self.failures = 0
         self.dropped_candidates = [0] * n
 
-    def submit(self, i: int, request: tuple) -> None:
-        self.inflight[self.actors[i].collect.remote(*request)] = i
+    def _new(self, i: int, actor) -> None:
+        """Worker ``i`` is ``actor``: the first call queued on it answers once Ray has placed and built it."""
+        self.actors[i] = actor
+        self.built[i] = actor.info.remote()
 
-    def next(self, timeout: float):
-        """(worker index, Fragment or None when the call failed); raises on a stall or too many failures."""
+    def submit(self, i: int, request: tuple) -> None:
+        ref = self.actors[i].collect.remote(*request)
+        self.inflight[ref] = i
+        self.started[ref] = time.time()
+
+    def _deadline(self, ref, now: float) -> float | None:
+        """When the call ``ref`` is past the sample timeout; None while its worker is still being placed or
+        built (that wait is bounded by the stall limit instead)."""
         import ray
 
-        ready, _ = ray.wait(list(self.inflight), num_returns=1, timeout=timeout)
-        if not ready:
-            raise TimeoutError(f"no fragment from any of {len(self.actors)} rollout workers in {timeout:.0f} s: "
-                               "does the cluster have workers x worker_cpus CPUs free (config keys workers, "
-                               "worker_cpus, evaluator_cpus)?")
+        i = self.inflight[ref]
+        built = self.built[i]
+        if not isinstance(built, float):
+            if ray.wait([built], timeout=0)[0]:  # answered (or failed: the call then fails too)
+                self.built[i] = built = now
+            else:
+                return None
+        return max(self.started[ref], built) + self.sample_timeout
+
+    def next(self, timeout: float):
+        """(worker index, Fragment or None when the call failed or timed out); raises on a stall (no
+        fragment from any worker for ``timeout`` seconds) or too many failures."""
+        import ray
+
+        stall = time.time() + timeout
+        while True:
+            now = time.time()
+            deadlines = {ref: self._deadline(ref, now) for ref in self.inflight}
+            # while a worker is being built, look again each second for when its clock starts
+            wait = min([stall - now, *(d - now for d in deadlines.values() if d is not None),
+                        *([1.0] if None in deadlines.values() else [])])
+            ready, _ = ray.wait(list(self.inflight), num_returns=1, timeout=max(0.0, wait))
+            if ready:
+                break
+            now = time.time()
+            late = [ref for ref, d in deadlines.items() if d is not None and d <= now]
+            if late:
+                i = self.inflight.pop(late[0])
+                self.started.pop(late[0], None)
+                self._timed_out(i)
+                return i, None
+            if now >= stall:
+                raise TimeoutError(f"no fragment from any of {len(self.actors)} rollout workers in {timeout:.0f} s: "
+                                   "does the cluster have workers x worker_cpus CPUs free (config keys workers, "
+                                   "worker_cpus, evaluator_cpus)?")
         i = self.inflight.pop(ready[0])
+        self.started.pop(ready[0], None)
         try:
             frag = ray.get(ready[0])
         except actor_errors() as e:
@@ -92,6 +139,7 @@ class RolloutPool:
         ready, _ = ray.wait(list(self.inflight), num_returns=len(self.inflight), timeout=timeout)
         for ref in ready:
             i = self.inflight.pop(ref)
+            self.started.pop(ref, None)
             try:
                 ray.get(ref)
             except actor_errors() as e:
@@ -109,6 +157,13 @@ class RolloutPool:
             raise WorkerFailures(f"rollout workers failed {self.failures} times, more than max_worker_failures="
                                  f"{self.max_failures}; last: worker {i}: {why}")
 
+    def _timed_out(self, i: int) -> None:
+        """Worker ``i``'s call ran past the sample timeout: the actor is alive but hung (a stuck env, a
+        deadlock), which no failed call would ever show. Killed and replaced, and counted like a crash."""
+        self._count(i, f"no fragment within sample_timeout_s={self.sample_timeout:g} s: hung, killed")
+        self.restarting[i] = True
+        self._replace(i)
+
     def _failed(self, i: int, error: BaseException) -> None:
         import ray.exceptions as rx
 
@@ -123,6 +178,8 @@ class RolloutPool:
             # flight, which an in-place ``ray.kill(no_restart=False)`` allows)
             self._replace(i)
             return
+        # the process died and Ray brings it back: the next call's clock starts once it is built again
+        self.built[i] = self.actors[i].info.remote()
         if isinstance(error, rx.ActorDiedError):
             self.consecutive[i] += 1
         if self.consecutive[i] >= 2:
@@ -137,7 +194,7 @@ class RolloutPool:
             ray.kill(self.actors[i], no_restart=True)
         except Exception:  # noqa: BLE001 - already gone
             pass
-        self.actors[i] = self.make(i, fresh=True)
+        self._new(i, self.make(i, fresh=True))
         self.consecutive[i] = 0
         self.say(f"vlndist: rollout worker {i} replaced by a new actor")
 

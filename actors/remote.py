@@ -41,6 +41,11 @@ def replay_actor_name(run_dir: Path | str) -> str:
     return f"vlndist:{Path(run_dir).name}:replay"
 
 
+def evaluator_actor_name(run_dir: Path | str, split: str) -> str:
+    """The Ray name of the evaluator of ``split`` of the run in ``run_dir``."""
+    return f"vlndist:{Path(run_dir).name}:evaluator-{split}"
+
+
 def ensure_data(data_dir: str, spec: DataSpec) -> str:
     """The data directory on this node. A synthetic world missing here (another node than the driver's,
     without shared storage) is generated again from its spec, under a file lock so that actors starting

@@ -51,7 +51,7 @@ LR_SCHEDULES = ("constant", "cosine")
 PRECISIONS = ("fp32", "bf16")
 # what only Ray mode reads: how many actors, their resources, their messages, the lag and failures it accepts
 RAY_OPTIONS = ("workers", "worker_cpus", "worker_threads", "evaluator_cpus", "fragment_episodes", "max_policy_lag",
-               "max_worker_failures")
+               "max_worker_failures", "sample_timeout_s", "eval_timeout_s")
 FEATURE_KEYS = ("kind", "path")  # the FeatureSpec fields the section features sets (the others: feature_* keys)
 # SACDiscreteConfig field -> the config key that sets it
 SAC_KEYS = {"tau": "sac_tau", "init_alpha": "sac_init_alpha", "target_entropy_scale": "sac_target_entropy",
@@ -134,7 +134,11 @@ NonNegative = _number("a finite number >= 0", ge=0, lt=math.inf)
 Positive = _number("a positive number", gt=0, lt=math.inf)
 Finite = _number("a finite number", gt=-math.inf, lt=math.inf)
 UnitInterval = _number("a number in (0, 1]", gt=0, le=1)
-CPUs = _number("a positive number of CPUs", gt=0, lt=math.inf)
+# null: chosen when the run starts (Ray mode fits the actors to the CPUs the cluster has free)
+FittedCPUs = Annotated[Annotated[_Number, Field(gt=0, lt=math.inf)] | None,
+                       _expect("a positive number of CPUs, or null (fitted to the cluster)")]
+Timeout = Annotated[Annotated[_Number, Field(gt=0, lt=math.inf)] | None,
+                    _expect("a positive number of seconds, or null (derived from the work of one call)")]
 WeightAverage = _number("a decay in [0, 1) (0: off)", ge=0, lt=1)
 Precision = _choice(*PRECISIONS)
 Device = Annotated[str, Strict(), Field(pattern=r"^(auto|cpu|cuda(:\d+)?)$"), _expect("auto, cpu, cuda or cuda:N")]
@@ -318,12 +322,23 @@ class TrainConfig:
     register_alias: Text = "champion"  # ... and point this alias at the new version
     # --- distributed training on Ray (learner/distributed.py); local mode refuses them (RAY_OPTIONS) ------
     workers: Count = 2  # rollout worker actors
-    worker_cpus: CPUs = 1.0  # CPUs Ray reserves per rollout worker (fractions allowed)
+    # CPUs Ray reserves per rollout worker / per evaluator actor (fractions allowed). null: fitted when the run
+    # starts, so that the workers and the evaluators (one per evaluated split) share the CPUs the cluster has
+    # free, at most worker_threads each; a number is used as it is. Either way a run whose actors cannot all be
+    # placed (or would get under 0.1 CPU each) stops before training, naming the CPUs needed and the cluster's
+    worker_cpus: FittedCPUs = None
     worker_threads: Count = 1  # torch threads per rollout worker and evaluator
-    evaluator_cpus: CPUs = 1.0  # CPUs Ray reserves per evaluator actor
+    evaluator_cpus: FittedCPUs = None
     fragment_episodes: Count0 = 0  # finished episodes per worker message; 0: ceil(batch_episodes / workers)
     max_policy_lag: Count0 = 2  # fragments acted by a policy more than this many versions old are dropped
     max_worker_failures: Count0 = 10  # rollout worker / replay server failures tolerated before the run stops
+    # seconds a rollout worker's collect call may run (from when the worker is placed and built); past it the
+    # worker is killed, replaced and counted as a failure (max_worker_failures). null: 1 s per batched env step
+    # of a fragment (ceil(fragment episodes / envs) x env max_steps), at least 120 s
+    sample_timeout_s: Timeout = None
+    # seconds one evaluation of a split may run; past it (or when the evaluator dies) the evaluator is replaced
+    # and the evaluation retried, 3 tries in all. null: 1 s per batched env step of the split, at least 600 s
+    eval_timeout_s: Timeout = None
 
     @model_validator(mode="wrap")
     @classmethod

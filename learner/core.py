@@ -18,7 +18,7 @@ from typing import Protocol, runtime_checkable
 # counters every mode reports (0 where a mode has nothing to count), so a run logs the same metric names in
 # every mode; see actors/pool.py and actors/replay_client.py for what the Ray mode counts
 COUNTERS = ("workers/restarts", "replay/restarts", "replay/lost_steps", "replay/lost_episodes",
-            "lag/dropped_fragments", "lag/dropped_episodes", "rollout/dropped_phase_fragments")
+            "lag/dropped_fragments", "lag/dropped_episodes", "rollout/dropped_phase_fragments", "evaluators/restarts")
 
 
 @runtime_checkable

@@ -5,17 +5,21 @@ phases, the checkpoints and the MLflow metric names are :func:`learner.loop.run_
 Each rollout worker keeps one ``collect`` call in flight (actors/pool.py); an update takes ``batch_episodes``
 episodes from the fragments that came back and publishes the new weights with one ``ray.put``, which the
 workers fetch by reference when they next start a fragment. Fragments more than ``max_policy_lag`` versions
-behind are dropped; a worker that dies is restarted (past ``max_worker_failures`` failures the run stops);
-the replay server snapshots at every checkpoint and restores its snapshot when Ray restarts it.
+behind are dropped; a worker that dies, raises or hangs past ``sample_timeout_s`` is restarted (past
+``max_worker_failures`` failures the run stops); the replay server snapshots at every checkpoint and restores
+its snapshot when Ray restarts it; an evaluator that dies or runs past ``eval_timeout_s`` is replaced and its
+evaluation retried. Actors whose CPUs the config leaves unset are fitted to the cluster's free CPUs, and a run
+whose actors cannot all be placed stops before it trains (:func:`fit_cpus`).
 """
 
 from __future__ import annotations
 
 import math
 import os
+import time
 from pathlib import Path
 
-from actors.pool import STALL_S, Collector, RolloutPool, WorkerFailures
+from actors.pool import STALL_S, Collector, RolloutPool, WorkerFailures, actor_errors, describe_error
 from actors.rollout import Episode
 from actors.replay_client import RemoteReplay
 
@@ -45,6 +49,93 @@ def connect(address: str | None) -> bool:
     return True
 
 
+MIN_ACTOR_CPUS = 0.1  # the fewest CPUs a fitted rollout worker or evaluator gets
+FIT_WAIT_S = 15.0  # how long a run whose actors do not fit waits for CPUs to free (actors of a run just ended)
+STEP_S = 1.0  # seconds allowed per batched env step in the derived sample and evaluation timeouts
+MIN_SAMPLE_TIMEOUT_S = 120.0
+MIN_EVAL_TIMEOUT_S = 600.0
+EVAL_TRIES = 3  # evaluator actors one evaluation is tried on before the run stops
+
+
+class ClusterTooSmall(ValueError):
+    """The config's actors do not fit the CPUs the cluster has free."""
+
+
+class EvaluatorFailures(RuntimeError):
+    """An evaluation failed on :data:`EVAL_TRIES` evaluator actors in a row."""
+
+
+def evaluated_splits(config: TrainConfig) -> list[str]:
+    """The splits a run evaluates, one evaluator actor each: the selection split and ``eval_splits``."""
+    return list(dict.fromkeys([config.select_split, *config.eval_splits]))
+
+
+def fit_cpus(config: TrainConfig, free: float, total: float | None = None) -> tuple[float, float]:
+    """(CPUs per rollout worker, CPUs per evaluator) for a cluster with ``free`` CPUs free (``total`` in all).
+    ``worker_cpus`` / ``evaluator_cpus`` that the config sets are kept; those it leaves unset (null) share what
+    the others leave, equally, at most ``worker_threads`` each (what one actor's torch threads use), in
+    hundredths of a CPU. The replay server takes no CPU. ClusterTooSmall when the actors need more than
+    ``free`` or a fitted one would get under :data:`MIN_ACTOR_CPUS`; its message names both numbers."""
+    w, e = config.workers, len(evaluated_splits(config))
+    wc, ec = config.worker_cpus, config.evaluator_cpus
+    cap = float(config.worker_threads)
+
+    def share(cpus: float, n: int) -> float:
+        return min(cap, math.floor(max(0.0, cpus) / n * 100 + 1e-6) / 100)
+
+    if wc is None and ec is None:
+        wc = ec = share(free, w + e)
+    elif wc is None:
+        wc = share(free - e * ec, w)
+    elif ec is None:
+        ec = share(free - w * wc, e)
+    fitted = [k for k in ("worker_cpus", "evaluator_cpus") if getattr(config, k) is None]
+    least = (w * (config.worker_cpus or MIN_ACTOR_CPUS) + e * (config.evaluator_cpus or MIN_ACTOR_CPUS))
+    if least > free + 1e-6 or any(getattr(config, k) is None and v < MIN_ACTOR_CPUS - 1e-9
+                                  for k, v in (("worker_cpus", wc), ("evaluator_cpus", ec))):
+        have = f"{free:g} CPUs free" + (f" ({total:g} in all)" if total is not None and total != free else "")
+        asked = (f"{w} rollout workers x worker_cpus={_cpus(config.worker_cpus)} + {e} evaluator"
+                 f"{'s' if e > 1 else ''} x evaluator_cpus={_cpus(config.evaluator_cpus)}")
+        raise ClusterTooSmall(
+            f"the run's actors do not fit the Ray cluster: {asked} need {least:g} CPUs"
+            + (f" (at least {MIN_ACTOR_CPUS:g} for each fitted actor)" if fitted else "")
+            + f", but the cluster has {have}; lower workers"
+            + (", worker_cpus or evaluator_cpus, leave them unset (null) to fit them to the cluster,"
+               if len(fitted) < 2 else "") + " or add CPUs (ray start --num-cpus, more nodes)")
+    return float(wc), float(ec)
+
+
+def _fits(config: TrainConfig, cpus: float) -> bool:
+    try:
+        fit_cpus(config, cpus)
+        return True
+    except ClusterTooSmall:
+        return False
+
+
+def _cpus(value) -> str:
+    return "fitted" if value is None else f"{value:g}"
+
+
+def sample_timeout(config: TrainConfig, fragment_episodes: int) -> float:
+    """Seconds one ``collect`` call may run: ``sample_timeout_s``, else :data:`STEP_S` per batched env step of a
+    fragment (``ceil(fragment_episodes / envs)`` episodes per env, each up to ``env.max_steps`` steps), at least
+    :data:`MIN_SAMPLE_TIMEOUT_S`."""
+    if config.sample_timeout_s is not None:
+        return float(config.sample_timeout_s)
+    steps = math.ceil(fragment_episodes / config.envs) * config.env_config.max_steps
+    return max(MIN_SAMPLE_TIMEOUT_S, steps * STEP_S)
+
+
+def eval_timeout(config: TrainConfig, instructions: int, batch: int) -> float:
+    """Seconds one evaluation of ``instructions`` instructions by an evaluator of ``batch`` envs may run:
+    ``eval_timeout_s``, else :data:`STEP_S` per batched env step, at least :data:`MIN_EVAL_TIMEOUT_S`."""
+    if config.eval_timeout_s is not None:
+        return float(config.eval_timeout_s)
+    steps = (math.ceil(instructions / max(1, batch)) + 1) * config.env_config.max_steps
+    return max(MIN_EVAL_TIMEOUT_S, steps * STEP_S)
+
+
 def in_ray_job() -> bool:
     """Whether this process is the driver of a submitted Ray job (``ray job submit``)."""
     return bool(os.environ.get("RAY_JOB_ID") or os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR"))
@@ -60,7 +151,12 @@ class RaySource(Collector):
     def demonstrations(self, n: int) -> list:
         import ray
 
-        return ray.get(self.pool.actors[0].collect.remote(n, "teacher", 0.0, -2, -1, [])).records
+        ref = self.pool.actors[0].collect.remote(n, "teacher", 0.0, -2, -1, [])
+        try:
+            return ray.get(ref, timeout=STALL_S).records
+        except ray.exceptions.GetTimeoutError:
+            raise TimeoutError(f"no demonstrations ({n} teacher episodes) from rollout worker 0 in {STALL_S:.0f} s") \
+                from None
 
     def restart(self, step: int) -> None:
         pass  # the actors' streams run on; a resumed Ray run continues from the checkpoint, not exactly
@@ -72,34 +168,71 @@ class RaySource(Collector):
 
 
 class RayEvaluators:
-    """One evaluator actor per split, made on first use; weights go to it by one ``ray.put``."""
+    """One evaluator actor per split, made on first use; weights go to it by one ``ray.put``. An evaluation
+    that fails (the actor died, or raised) or runs past its timeout (``eval_timeout_s``) is logged, counted in
+    ``evaluators/restarts`` and retried on a new actor, :data:`EVAL_TRIES` tries in all."""
 
-    def __init__(self, setup: RunSetup, config: TrainConfig, data: tuple):
-        self.spec, self.config, self.data, self.actors = setup.worker_spec, config, data, {}
+    def __init__(self, setup: RunSetup, config: TrainConfig, data: tuple, cpus: float, say, counters: dict):
+        self.spec, self.config, self.data, self.cpus = setup.worker_spec, config, data, cpus
+        self.run, self.say, self.counters = setup.run, say, counters
+        self.actors: dict = {}  # split -> (actor, seconds an evaluation of its split may take)
+        self.made: dict = {}  # split -> evaluator actors made for it
+
+    def _actor(self, split: str):
+        import ray
+
+        from actors.remote import evaluator_actor_name
+        from vlndist.eval.actor import make_evaluator_actor
+
+        if split not in self.actors:
+            spec = self.spec.evaluator(split)
+            n = self.made[split] = self.made.get(split, 0) + 1
+            name = evaluator_actor_name(self.run, split) + (f".{n - 1}" if n > 1 else "")
+            actor = make_evaluator_actor(spec, cpus=self.cpus, threads=self.config.worker_threads, data=self.data,
+                                         name=name)
+            self.actors[split] = (actor, None)
+            try:
+                instructions = ray.get(actor.ready.remote(), timeout=STALL_S)
+            except ray.exceptions.GetTimeoutError:
+                self._drop(split)
+                raise TimeoutError(f"the evaluator of split {split!r} was not placed within {STALL_S:.0f} s: it needs "
+                                   f"evaluator_cpus={self.cpus:g} CPUs free beside the rollout "
+                                   "workers (config keys evaluator_cpus, workers, worker_cpus)") from None
+            self.actors[split] = (actor, eval_timeout(self.config, instructions, spec.batch_size))
+        return self.actors[split]
 
     def evaluate(self, split: str, version: int, weights: dict, limit: int = 0) -> tuple[dict, dict]:
         import ray
 
-        from vlndist.eval.actor import make_evaluator_actor
-
-        if split not in self.actors:
-            actor = make_evaluator_actor(self.spec.evaluator(split), cpus=self.config.evaluator_cpus,
-                                         threads=self.config.worker_threads, data=self.data)
+        boxed = [ray.put(weights)]
+        for attempt in range(1, EVAL_TRIES + 1):
             try:
-                ray.get(actor.ready.remote(), timeout=STALL_S)
+                actor, timeout = self._actor(split)
+                return ray.get(actor.evaluate.remote(version, boxed, limit), timeout=timeout)
             except ray.exceptions.GetTimeoutError:
-                ray.kill(actor)
-                raise TimeoutError(f"the evaluator of split {split!r} was not placed within {STALL_S:.0f} s: it needs "
-                                   f"evaluator_cpus={self.config.evaluator_cpus:g} CPUs free beside the rollout "
-                                   "workers (config keys evaluator_cpus, workers, worker_cpus)") from None
-            self.actors[split] = actor
-        return ray.get(self.actors[split].evaluate.remote(version, [ray.put(weights)], limit))
+                why = f"no result within eval_timeout_s={timeout:g} s"
+            except actor_errors() as e:
+                why = describe_error(e)
+            self._drop(split)
+            self.counters["evaluators/restarts"] += 1
+            again = (f"; replacing it and retrying the evaluation ({attempt + 1}/{EVAL_TRIES})"
+                     if attempt < EVAL_TRIES else "")
+            self.say(f"vlndist: evaluator of split {split!r} failed ({why}){again}")
+        raise EvaluatorFailures(f"the evaluation of split {split!r} failed on {EVAL_TRIES} evaluator actors in a row; "
+                                f"last: {why}")
 
-    def close(self) -> None:
+    def _drop(self, split: str) -> None:
         import ray
 
-        for actor in self.actors.values():
-            ray.kill(actor)
+        actor, _ = self.actors.pop(split, (None, None))
+        try:
+            ray.kill(actor, no_restart=True)
+        except Exception:  # noqa: BLE001 - already gone
+            pass
+
+    def close(self) -> None:
+        for split in list(self.actors):
+            self._drop(split)
 
 
 class RayTransport(Transport):
@@ -110,7 +243,7 @@ class RayTransport(Transport):
 
         self.config, self.run, self.say = config, setup.run, say
         self.data = (str(setup.data_dir), config.data_spec)
-        self._check_resources(ray)
+        self.worker_cpus, self.evaluator_cpus = self._fit(ray)
         self.counters_ = {c: 0 for c in COUNTERS}
         generation: dict = {}
 
@@ -118,13 +251,14 @@ class RayTransport(Transport):
             generation[i] = generation.get(i, 0) + int(fresh)
             spec = setup.worker_spec.replace(seed=config.seed + 1000 * generation[i], worker_id=i)
             name = rollout_actor_name(self.run, i) + (f".{generation[i]}" if generation[i] else "")
-            return make_rollout_actor(spec, cpus=config.worker_cpus, threads=config.worker_threads, data=self.data,
+            return make_rollout_actor(spec, cpus=self.worker_cpus, threads=config.worker_threads, data=self.data,
                                       name=name)
 
-        self.pool = RolloutPool(make_worker, config.workers, config.max_worker_failures, say)
         per_worker = config.fragment_episodes or math.ceil(config.batch_episodes / config.workers)
+        self.sample_timeout = sample_timeout(config, per_worker)
+        self.pool = RolloutPool(make_worker, config.workers, config.max_worker_failures, say, self.sample_timeout)
         self.source = self.publisher = RaySource(self.pool, per_worker, config.max_policy_lag, self.counters_)
-        self.evaluator = RayEvaluators(setup, config, self.data)
+        self.evaluator = RayEvaluators(setup, config, self.data, self.evaluator_cpus, say, self.counters_)
         self.remote_replay: RemoteReplay | None = None
 
     def replay(self, options: dict, snapshot=None):
@@ -142,8 +276,9 @@ class RayTransport(Transport):
         import ray
 
         c = self.config
-        return (f"ray: {c.workers} rollout workers x {c.envs} envs, "
-                f"{ray.cluster_resources().get('CPU', 0):g} CPUs in the cluster")
+        return (f"ray: {c.workers} rollout workers x {c.envs} envs, {self.worker_cpus:g} CPUs each, "
+                f"evaluators {self.evaluator_cpus:g} CPUs each, {ray.cluster_resources().get('CPU', 0):g} CPUs in the "
+                f"cluster, sample timeout {self.sample_timeout:g} s")
 
     def before_checkpoint(self, step: int, replay) -> None:
         if self.remote_replay is not None:
@@ -163,14 +298,28 @@ class RayTransport(Transport):
             self.remote_replay.shutdown()
         self.evaluator.close()
 
-    def _check_resources(self, ray) -> None:
+    def _fit(self, ray) -> tuple[float, float]:
+        """The CPUs per rollout worker and per evaluator (:func:`fit_cpus`) for the CPUs the cluster has free.
+        When they do not fit those but would fit the whole cluster, waits up to :data:`FIT_WAIT_S` for CPUs to
+        free (the actors of a run that just ended); ClusterTooSmall after that, or at once."""
         c = self.config
-        need = c.workers * c.worker_cpus + c.evaluator_cpus
-        have = ray.cluster_resources().get("CPU", 0.0)
-        if need > have:
-            self.say(f"vlndist: warning: {c.workers} rollout workers x worker_cpus={c.worker_cpus:g} + evaluator_cpus="
-                     f"{c.evaluator_cpus:g} need {need:g} CPUs but the cluster has {have:g}: actors will wait for "
-                     "CPUs (an autoscaling cluster adds nodes; otherwise lower workers or worker_cpus)")
+        deadline = time.time() + FIT_WAIT_S
+        while True:
+            free = ray.available_resources().get("CPU", 0.0)
+            total = ray.cluster_resources().get("CPU", 0.0)
+            try:
+                wc, ec = fit_cpus(c, free, total)
+                break
+            except ClusterTooSmall:
+                if time.time() >= deadline or not _fits(c, total):
+                    raise
+                time.sleep(0.5)
+        e = len(evaluated_splits(c))
+        how = ("as the config sets" if c.worker_cpus is not None and c.evaluator_cpus is not None else
+               f"fitted to the cluster's {free:g} free CPUs")
+        self.say(f"vlndist: CPUs per actor ({how}): {c.workers} rollout workers x {wc:g} + {e} evaluator"
+                 f"{'s' if e > 1 else ''} x {ec:g} = {c.workers * wc + e * ec:g} of {total:g}; replay server 0")
+        return wc, ec
 
 
 def train_distributed(config: TrainConfig, out: Path | None = None, tracking_uri: str | None = None,
@@ -190,4 +339,5 @@ def train_distributed(config: TrainConfig, out: Path | None = None, tracking_uri
             ray.shutdown()
 
 
-__all__ = ["train_distributed", "connect", "in_ray_job", "RayTransport", "WorkerFailures"]
+__all__ = ["train_distributed", "connect", "in_ray_job", "RayTransport", "WorkerFailures", "ClusterTooSmall",
+           "EvaluatorFailures", "fit_cpus", "sample_timeout", "eval_timeout"]

@@ -105,7 +105,10 @@ def test_rayjob_manifest(monkeypatch):
     out = argv[argv.index("--out") + 1]
     assert out.startswith("/"), "the RayJob's --out must be absolute (a job's working dir is temporary)"
     sets = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
-    load_config(ROOT / config, sets)  # the config exists and every override is a valid key and value
+    train = load_config(ROOT / config, sets)  # the config exists and every override is a valid key and value
+    from learner.distributed import fit_cpus
+
+    fit_cpus(train, _cluster_cpus(spec["rayClusterSpec"]))  # its actors fit the cluster the RayJob brings up
     env = yaml.safe_load(spec["runtimeEnvYAML"])
     monkeypatch.chdir(ROOT)
     check_runtime_env(env, "RayJob runtimeEnvYAML")
@@ -114,6 +117,20 @@ def test_rayjob_manifest(monkeypatch):
     mount = {m["mountPath"] for c in spec["rayClusterSpec"]["headGroupSpec"]["template"]["spec"]["containers"]
              for m in c.get("volumeMounts", [])}
     assert any(out.startswith(m) for m in mount), f"--out {out} is not on a volume the head mounts ({mount})"
+
+
+def _cluster_cpus(cluster: dict) -> float:
+    """The CPUs Ray sees in a RayCluster spec: each group's ``num-cpus`` start parameter, else its Ray
+    container's CPU request, times its replicas."""
+    def cpus(group: dict) -> float:
+        value = group.get("rayStartParams", {}).get("num-cpus")
+        if value is None:
+            value = group["template"]["spec"]["containers"][0]["resources"]["requests"]["cpu"]
+        value = str(value)
+        return float(value[:-1]) / 1000 if value.endswith("m") else float(value)
+
+    groups = cluster.get("workerGroupSpecs", [])
+    return cpus(cluster["headGroupSpec"]) + sum(g.get("replicas", 1) * cpus(g) for g in groups)
 
 
 def test_rayservice_manifest_holds_a_valid_serve_config():

@@ -1,11 +1,18 @@
 """Distributed training on a local Ray: a short run logs to MLflow; a killed rollout worker is restarted
-and counted; the run stops past max_worker_failures; the replay server restores its snapshot after a
-restart and counts what it lost; the job entry point refuses relative paths in a job; and (slow) the
-real job API: ``ray start --head`` on loopback, ``ray job submit``, SUCCEEDED, the MLflow run on disk."""
+and counted; the run stops past max_worker_failures; a hung worker is killed after the sample timeout,
+replaced and counted; a killed evaluator is replaced and its evaluation retried; the replay server restores
+its snapshot after a restart and counts what it lost; the job entry point refuses relative paths in a job;
+actors are fitted to the cluster's CPUs, and a config whose actors cannot fit fails at once naming both
+numbers; and (slow) the real job API: ``ray start --head`` on loopback, ``ray job submit`` of the smoke config
+as it is on 2 CPUs, SUCCEEDED, the MLflow run on disk; a driver killed after a checkpoint, resumed with
+``--resume`` to the configured update count."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -13,6 +20,7 @@ import threading
 import time
 from pathlib import Path
 
+import mlflow
 import numpy as np
 import pytest
 
@@ -358,8 +366,6 @@ def cluster_pids(temp_dir: str) -> set[int]:
 
 def stop_pids(pids: set[int]) -> None:
     """SIGTERM these processes, then SIGKILL those still alive after 10 s."""
-    import signal
-
     for sig, wait in ((signal.SIGTERM, 10.0), (signal.SIGKILL, 5.0)):
         for pid in pids:
             try:
@@ -382,23 +388,17 @@ def _alive(pid: int) -> bool:
     return state[state.rindex(")") + 2] != "Z"  # a zombie has exited (its parent has not reaped it yet)
 
 
-@pytest.mark.slow
-def test_ray_job_submit_runs_the_learner(tmp_path):
-    import yaml
-
+@contextlib.contextmanager
+def ray_head(num_cpus: int = 2):
+    """``ray start --head --num-cpus N`` on loopback, every port taken from the free ones; yields (GCS address,
+    dashboard URL, environment with this venv's ``ray`` first on PATH). Stops every process of the cluster."""
     port, dash = free_port(), free_port()
     temp_dir = tempfile.mkdtemp(prefix="vr", dir="/tmp")  # short: Ray's socket paths must fit 107 bytes
     bin_dir = Path(sys.executable).parent
     env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}"}
     env.pop("RAY_ADDRESS", None)
-    out = tmp_path / "job-run"
-    runtime_env = yaml.safe_load((ROOT / "deploy" / "runtime_env.yaml").read_text())
-    runtime_env.pop("pip", None)  # the test machine has the packages (and no network)
-    runtime_env.setdefault("env_vars", {})["VLNDIST_CACHE"] = os.environ["VLNDIST_CACHE"]
-    env_file = tmp_path / "runtime_env.yaml"
-    env_file.write_text(yaml.safe_dump(runtime_env))
     start = subprocess.run([str(bin_dir / "ray"), "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
-                            "--num-cpus=2", "--include-dashboard=true", f"--dashboard-port={dash}",
+                            f"--num-cpus={num_cpus}", "--include-dashboard=true", f"--dashboard-port={dash}",
                             # every fixed default port taken from the pool too: another Ray on this machine
                             # (another user's, or this module's local_ray) holds the defaults
                             *[f"--{name}={free_port()}" for name in (
@@ -410,43 +410,213 @@ def test_ray_job_submit_runs_the_learner(tmp_path):
     pids = cluster_pids(temp_dir)
     try:
         assert start.returncode == 0, start.stdout + start.stderr
-        t = time.time()
-        submit = [str(bin_dir / "ray"), "job", "submit", "--address", f"http://127.0.0.1:{dash}", "--working-dir", ".",
-                  "--runtime-env", str(env_file), "--", "python", "-m", "learner", "--config", "configs/smoke.yaml",
-                  "--out", str(out), *[f"--set={s}" for s in SMALL], "--set=phases=[{algo: bc, updates: 3}]"]
-        for _ in range(20):  # the head's job agent comes up a few seconds after `ray start` returns
-            job = subprocess.run(submit, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
-            if "No available agent" not in job.stderr:
-                break
-            time.sleep(2)
-        log = job.stdout[-3000:] + job.stderr[-3000:]
-        assert job.returncode == 0 and "succeeded" in log.lower(), log
-        assert time.time() - t < 240
-        from ray.job_submission import JobSubmissionClient
-
-        jobs = JobSubmissionClient(f"http://127.0.0.1:{dash}").list_jobs()
-        assert [j.status.value for j in jobs] == ["SUCCEEDED"]
-        _, run = mlflow_run(out)
-        assert run.info.status == "FINISHED" and "eval/val_seen/sr" in run.data.metrics
-        assert (out / "mlflow" / "mlflow.db").is_file()
+        yield f"127.0.0.1:{port}", f"http://127.0.0.1:{dash}", env
     finally:
         pids |= cluster_pids(temp_dir)
         stop_pids(pids)
     assert not cluster_pids(temp_dir), "cluster processes left running"
-    import shutil
-
     shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+def submit_job(dashboard: str, env: dict, runtime_env: Path, args: list[str]) -> subprocess.CompletedProcess:
+    """``ray job submit`` of ``python -m learner ARGS`` with this checkout as the working directory; waits for
+    the job to end (at most 240 s)."""
+    submit = [str(Path(sys.executable).parent / "ray"), "job", "submit", "--address", dashboard, "--working-dir", ".",
+              "--runtime-env", str(runtime_env), "--", "python", "-m", "learner", *args]
+    for _ in range(20):  # the head's job agent comes up a few seconds after `ray start` returns
+        job = subprocess.run(submit, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+        if "No available agent" not in job.stderr:
+            return job
+        time.sleep(2)
+    return job
+
+
+@pytest.mark.slow
+def test_ray_job_submit_runs_the_learner(tmp_path):
+    import yaml
+
+    out = tmp_path / "job-run"
+    runtime_env = yaml.safe_load((ROOT / "deploy" / "runtime_env.yaml").read_text())
+    runtime_env.pop("pip", None)  # the test machine has the packages (and no network)
+    runtime_env.setdefault("env_vars", {})["VLNDIST_CACHE"] = os.environ["VLNDIST_CACHE"]
+    env_file = tmp_path / "runtime_env.yaml"
+    env_file.write_text(yaml.safe_dump(runtime_env))
+    with ray_head(num_cpus=2) as (_, dashboard, env):
+        t = time.time()
+        # the smoke config as it is: its 2 rollout workers and 1 evaluator are fitted to the head's 2 CPUs
+        job = submit_job(dashboard, env, env_file, ["--config", "configs/smoke.yaml", "--out", str(out)])
+        log = job.stdout[-3000:] + job.stderr[-3000:]
+        assert job.returncode == 0 and "succeeded" in log.lower(), log
+        assert "fitted to the cluster's 2 free CPUs): 2 rollout workers x 0.66 + 1 evaluator x 0.66" in job.stdout, log
+        assert time.time() - t < 240
+        from ray.job_submission import JobSubmissionClient
+
+        jobs = JobSubmissionClient(dashboard).list_jobs()
+        assert [j.status.value for j in jobs] == ["SUCCEEDED"]
+        _, run = mlflow_run(out)
+        assert run.info.status == "FINISHED" and "eval/val_seen/sr" in run.data.metrics
+        assert (out / "mlflow" / "mlflow.db").is_file()
+
+
+def test_cpus_are_fitted_to_the_cluster_unless_the_config_sets_them():
+    from learner.distributed import ClusterTooSmall, fit_cpus
+
+    smoke = ROOT / "configs" / "smoke.yaml"
+    assert fit_cpus(load_config(smoke), 2.0) == (0.66, 0.66)  # 2 workers + 1 evaluator share 2 CPUs
+    assert fit_cpus(load_config(smoke), 64.0) == (1.0, 1.0)  # at most what one torch thread uses
+    assert fit_cpus(load_config(smoke, ["worker_threads=4"]), 64.0) == (4.0, 4.0)
+    assert fit_cpus(load_config(smoke, ["worker_cpus=0.5"]), 2.0) == (0.5, 1.0)  # a number is used as it is
+    assert fit_cpus(load_config(smoke, ["worker_cpus=0.8", "eval_splits=[val_seen, val_unseen]"]), 3.0) == (0.8, 0.7)
+    with pytest.raises(ClusterTooSmall, match=r"need 3 CPUs, but the cluster has 2 CPUs free \(4 in all\)"):
+        fit_cpus(load_config(smoke, ["worker_cpus=1", "evaluator_cpus=1"]), 2.0, 4.0)
+    with pytest.raises(ClusterTooSmall, match=r"30 rollout workers .* need 3.1 CPUs \(at least 0.1 for each fitted"):
+        fit_cpus(load_config(smoke, ["workers=30"]), 2.0)  # 2 / 31 = 0.06 CPUs each: too few
+
+
+@pytest.mark.parametrize("sets, need", [(["worker_cpus=1", "evaluator_cpus=1"], "need 3 CPUs"),
+                                        (["workers=2", "worker_cpus=1"], "need 2.1 CPUs")])
+def test_a_config_that_cannot_fit_the_cluster_fails_at_once_naming_both_numbers(local_ray, tmp_path, sets, need):
+    from learner.distributed import ClusterTooSmall
+
+    config = load_config(ROOT / "configs" / "smoke.yaml", sets)
+    t = time.time()
+    # what it needs and what the cluster has (all its 2 CPUs, or fewer if a test's actors are still ending)
+    has = r"but the cluster has (2 CPUs free|[\d.]+ CPUs free \(2 in all\))"
+    with pytest.raises(ClusterTooSmall, match=rf"{need}.* {has}"):
+        train_distributed(config, tmp_path / "run", quiet=True)
+    assert time.time() - t < 60
+    assert not (tmp_path / "run" / "mlflow").exists()  # stopped before anything trained or was tracked
 
 
 def test_an_evaluator_that_cannot_be_placed_fails_in_bounded_time_naming_its_cpus(local_ray, tmp_path, monkeypatch):
     import learner.distributed as distributed
 
     monkeypatch.setattr(distributed, "STALL_S", 5.0)
-    config = load_config(ROOT / "configs" / "smoke.yaml", SMALL + ["evaluator_cpus=3", "eval_every=2",
-                                                                    "phases=[{algo: bc, updates: 2}]"])
+    # CPUs taken by someone else after the run's start: the evaluator asks more than the cluster has free
+    monkeypatch.setattr(distributed, "fit_cpus", lambda config, free, total=None: (0.5, 3.0))
+    config = load_config(ROOT / "configs" / "smoke.yaml", SMALL + ["eval_every=2", "phases=[{algo: bc, updates: 2}]"])
     t = time.time()
     with pytest.raises(TimeoutError, match="evaluator of split 'val_seen' was not placed within 5 s.*evaluator_cpus=3"):
         train_distributed(config, tmp_path / "run", quiet=True)
     assert time.time() - t < 120
     _, run = mlflow_run(tmp_path / "run")
     assert run.info.status == "FAILED"
+
+
+def test_a_hung_rollout_worker_is_killed_after_the_sample_timeout_replaced_and_counted(local_ray, tmp_path,
+                                                                                        monkeypatch, capsys):
+    import actors.remote as remote
+
+    class HangsOnce(remote.RolloutActor):
+        """Worker 0 as first made (not its replacement) hangs in its second collect call, alive."""
+
+        def __init__(self, spec, *args):
+            super().__init__(spec, *args)
+            self.hangs = spec.worker_id == 0 and spec.seed < 1000  # a replacement's seed is seed + 1000 k
+
+        def collect(self, *args):
+            if self.hangs and self.calls == 1:
+                time.sleep(600)
+            return super().collect(*args)
+
+    monkeypatch.setattr(remote, "RolloutActor", HangsOnce)  # what make_rollout_actor wraps
+    out = tmp_path / "hung"
+    config = load_config(ROOT / "configs" / "smoke.yaml", SMALL + [
+        "sample_timeout_s=5", "phases=[{algo: bc, updates: 6}, {algo: reinforce, updates: 10}]"])
+    t = time.time()
+    train_distributed(config, out)
+    assert time.time() - t < 240
+    said = capsys.readouterr().out
+    assert "rollout worker 0 failed (no fragment within sample_timeout_s=5 s: hung, killed)" in said, said[-3000:]
+    assert "rollout worker 0 replaced by a new actor" in said
+    _, run = mlflow_run(out)
+    assert run.info.status == "FINISHED" and run.data.metrics["workers/restarts"] >= 1
+    assert (out / "checkpoints" / "step-15").is_dir()  # the whole schedule ran
+
+
+def _kill_evaluator(name: str, done: threading.Event, report: dict) -> None:
+    """Kill the named evaluator (for good: no restart by Ray) shortly after it exists."""
+    deadline = time.time() + 240
+    while time.time() < deadline and not done.is_set():
+        try:
+            actor = ray.get_actor(name)
+        except ValueError:
+            done.wait(0.1)
+            continue
+        done.wait(0.5)  # building, or evaluating
+        ray.kill(actor, no_restart=True)
+        report["run_still_going"] = not done.is_set()
+        return
+
+
+def test_a_killed_evaluator_is_replaced_and_its_evaluation_retried(local_ray, tmp_path, capsys):
+    from actors.remote import evaluator_actor_name
+
+    out = tmp_path / "evaluator"
+    config = load_config(ROOT / "configs" / "smoke.yaml", SMALL + ["eval_every=2", "eval_limit=64",
+                                                                    "phases=[{algo: bc, updates: 6}]"])
+    done, report = threading.Event(), {}
+    killer = threading.Thread(target=_kill_evaluator, args=(evaluator_actor_name(out, "val_seen"), done, report),
+                              daemon=True)
+    killer.start()
+    try:
+        results = train_distributed(config, out)
+    finally:
+        done.set()
+        killer.join(10)
+    assert report.get("run_still_going"), report
+    said = capsys.readouterr().out
+    assert "evaluator of split 'val_seen' failed (" in said and "retrying the evaluation (2/3)" in said, said[-3000:]
+    assert results["val_seen"]["n"] == 384
+    _, run = mlflow_run(out)
+    assert run.info.status == "FINISHED" and run.data.metrics["evaluators/restarts"] >= 1
+    steps = [h.step for h in mlflow.tracking.MlflowClient(f"sqlite:///{out / 'mlflow' / 'mlflow.db'}")
+             .get_metric_history(run.info.run_id, "eval/val_seen/sr")]
+    assert {2, 4, 6} <= set(steps), steps  # every evaluation happened, the one on the killed evaluator retried
+
+
+def alive_actors(address: str, prefix: str) -> list[str]:
+    """The names starting with ``prefix`` of the live actors of the cluster at ``address`` (the state API)."""
+    from ray.util.state import list_actors
+
+    actors = list_actors(address=address, filters=[("state", "=", "ALIVE")], limit=10_000, timeout=30)
+    return sorted(a.name for a in actors if (a.name or "").startswith(prefix))
+
+
+@pytest.mark.slow
+def test_a_killed_driver_is_resumed_with_resume_to_the_configured_update_count(tmp_path):
+    out = tmp_path / "driver"
+    with ray_head(num_cpus=2) as (address, dashboard, env):
+        learner = [sys.executable, "-m", "learner", "--address", address, "--out", str(out)]
+        # the smoke config, shorter: 6 updates, a checkpoint every 2
+        shorter = ["phases=[{algo: bc, updates: 3}, {algo: reinforce, updates: 3}]", "checkpoint_every=2",
+                   "eval_every=3", "eval_limit=64"]
+        with (tmp_path / "first.log").open("w") as log:
+            first = subprocess.Popen([*learner, "--config", "smoke", *[f"--set={s}" for s in shorter]], cwd=ROOT,
+                                     env=env, stdout=log, stderr=subprocess.STDOUT)
+            try:
+                deadline = time.time() + 180
+                while not (out / "checkpoints" / "step-2").is_dir() and first.poll() is None and time.time() < deadline:
+                    time.sleep(0.1)
+                prefix = f"vlndist:{out.name}:"  # the run's named actors (rollout workers, evaluator)
+                running = alive_actors(dashboard, prefix)
+            finally:
+                first.send_signal(signal.SIGKILL)  # the learner dies mid-run, its Ray actors left to the cluster
+                first.wait(30)
+        said = (tmp_path / "first.log").read_text()
+        assert (out / "checkpoints" / "step-2").is_dir() and first.returncode == -signal.SIGKILL, said[-3000:]
+        assert not (out / "model_uri.txt").exists()  # killed before the end
+        assert rollout_actor_name(out, 0) in running, running
+        # the actors belong to the dead driver's job: Ray ends them, so none is left to hold CPUs or names
+        deadline = time.time() + 60
+        while (left := alive_actors(dashboard, prefix)) and time.time() < deadline:
+            time.sleep(0.5)
+        assert not left, f"actors outlived their driver: {left}"
+        again = subprocess.run([*learner, "--resume"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+        said = again.stdout[-3000:] + again.stderr[-3000:]
+        assert again.returncode == 0, said
+        assert "resumed from" in again.stdout and "== smoke: best policy (selected on val_seen), 6 updates" in said
+    client, run = mlflow_run(out)  # the killed run, continued and finished
+    assert run.info.status == "FINISHED"
+    assert max(h.step for h in client.get_metric_history(run.info.run_id, "eval/val_seen/sr")) == 6
+    assert (out / "checkpoints" / "step-6").is_dir() and (out / "model_uri.txt").is_file()

@@ -8,10 +8,11 @@ metadata:
   name: vlndist-train
   labels: {app: vlndist, role: train}
 spec:
-  # the learner is the job's driver; --out is absolute on the shared volume
+  # the learner is the job's driver; --out is absolute on the shared volume. worker_cpus / evaluator_cpus
+  # unset: the 4 rollout workers and 2 evaluators are fitted to the worker pods' CPUs (2 x 2: 0.66 each)
   entrypoint: >-
     python -m learner --config configs/quickstart.yaml --out /mnt/vlndist/runs/quickstart
-    --set workers=4 --set worker_cpus=1 --set envs=32
+    --set workers=4 --set envs=32
   runtimeEnvYAML: |
     env_vars:
       VLNDIST_RUNS: /mnt/vlndist/runs
