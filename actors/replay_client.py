@@ -23,6 +23,7 @@ class RemoteReplay:
     new incarnation in a reply), asks the restarted server what it lost, and repeats the call."""
 
     RESTART_WAIT_S = 120.0
+    CALL_TIMEOUT_S = 300.0  # a server that answers no call in this long is hung: the run stops naming the call
 
     def __init__(self, make, max_failures: int, say, counters: dict):
         self.make, self.say, self.max_failures = make, say, max_failures
@@ -33,14 +34,19 @@ class RemoteReplay:
         self.counters = counters  # replay/restarts, replay/lost_steps, replay/lost_episodes
 
     def _get(self, method: str, *args):
-        """``actor.method(*args)``, waiting while the actor restarts (Ray refuses calls meanwhile)."""
+        """``actor.method(*args)``, waiting while the actor restarts (Ray refuses calls meanwhile); a call
+        unanswered for CALL_TIMEOUT_S stops the run with a WorkerFailures naming it."""
         import ray
         import ray.exceptions as rx
 
         deadline = time.time() + self.RESTART_WAIT_S
         while True:
             try:
-                return ray.get(getattr(self.actor, method).remote(*args))
+                return ray.get(getattr(self.actor, method).remote(*args), timeout=self.CALL_TIMEOUT_S)
+            except rx.GetTimeoutError:
+                raise WorkerFailures(f"the replay server did not answer {method} within {self.CALL_TIMEOUT_S:g} s "
+                                     "(hung, or its node is overloaded); the run stops and resumes with --resume "
+                                     "from its last checkpoint") from None
             except rx.ActorUnavailableError:
                 if time.time() > deadline:
                     raise

@@ -620,3 +620,24 @@ def test_a_killed_driver_is_resumed_with_resume_to_the_configured_update_count(t
     assert run.info.status == "FINISHED"
     assert max(h.step for h in client.get_metric_history(run.info.run_id, "eval/val_seen/sr")) == 6
     assert (out / "checkpoints" / "step-6").is_dir() and (out / "model_uri.txt").is_file()
+
+
+def test_a_hung_replay_server_stops_the_run_in_bounded_time_naming_the_call(local_ray, monkeypatch):
+    """A replay server that never answers: the driver's call fails after CALL_TIMEOUT_S with a message naming
+    the call, instead of waiting forever."""
+    import time
+
+    from actors.pool import WorkerFailures
+    from actors.replay_client import RemoteReplay
+
+    @local_ray.remote(num_cpus=0)
+    class Hung:
+        def status(self):
+            time.sleep(60)
+
+    monkeypatch.setattr(RemoteReplay, "CALL_TIMEOUT_S", 1.0)
+    replay = RemoteReplay(lambda: Hung.remote(), 1, print, {"replay/restarts": 0})
+    t0 = time.time()
+    with pytest.raises(WorkerFailures, match="did not answer status within 1 s"):
+        replay._call("status")
+    assert time.time() - t0 < 15
