@@ -85,6 +85,21 @@ def test_evaluate_equals_acting_with_memory(tracker, train):
         outputs_close(sliced, out)
 
 
+def test_an_out_of_range_slot_count_is_clamped_not_nan():
+    """A state from outside (a client's) with a count below 0, fractional or above the slots gives finite
+    logits, as the in-range count it is clamped to."""
+    model = make_model("ast", **MEM).eval()
+    lang = model.encode_language(*make_tokens())
+    x = make_inputs()
+    with torch.no_grad():
+        h, c, slots, count, hm, cm = model.initial_state(lang)
+        ref = model.act(lang, (h, c, slots, count, hm, cm), x).logits
+        for bad in (-1.0, 0.4, 99.0):
+            out = model.act(lang, (h, c, slots, torch.full_like(count, bad), hm, cm), x).logits
+            assert not torch.isnan(out).any()
+        torch.testing.assert_close(model.act(lang, (h, c, slots, torch.full_like(count, -1.0), hm, cm), x).logits, ref)
+
+
 def test_memory_changes_the_decision_and_every_memory_parameter_learns():
     torch.manual_seed(0)
     model = make_model("ast", **MEM).train()

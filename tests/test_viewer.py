@@ -69,6 +69,25 @@ def test_viewer_data_endpoints(server):
     assert nxt[0]["instr_id"] != ep["instr_id"]
 
 
+@pytest.mark.parametrize("space", ["tree", "panoramic"])
+def test_each_decision_names_the_tree_node_it_leads_to(server, space):
+    """What the viewer draws from: after each decision, the agent's node in the answer's tree, which holds the
+    viewpoint the decision walked to (in the panoramic space a move back reuses a node)."""
+    eps = get(server, "/v1/episodes", split="val_seen", limit=12).json()["episodes"]
+    for ep in eps:
+        ans = server.call("POST", "/v1/navigate", {"scan": ep["scan"], "viewpoint": ep["start"], "heading": ep["heading"],
+                                                   "instruction": ep["instruction"], "action_space": space}).json()
+        tree, here = ans["tree"], 0
+        for d in ans["decisions"]:
+            assert 0 <= d["node"] < len(tree)
+            if d["stop"]:
+                assert d["node"] == here
+            else:
+                assert tree[d["node"]]["viewpoint"] == d["walk"][-1]
+            here = d["node"]
+        assert tree[here]["viewpoint"] == ans["stop_viewpoint"]
+
+
 def test_viewer_refusals_name_the_field(server):
     r = get(server, "/v1/graph", scan="nowhere")
     assert r.status_code == 422 and r.json()["error"]["field"] == "scan"
@@ -162,8 +181,8 @@ def test_viewer_in_a_browser(server, tmp_path):
         assert int(svg.get_attribute("data-numbered")) == len(moves)
         assert svg.get_attribute("data-here") == served["stop_viewpoint"]
         # the server's trajectory tree drawn: one arrow per node but the root; the pursuing ones from the root
-        # to the agent's node (the newest: every move adds one), the others deprecated
-        assert int(svg.get_attribute("data-pursuing")) == served["tree"][-1]["depth"]
+        # to the agent's node after the last decision, the others deprecated
+        assert int(svg.get_attribute("data-pursuing")) == served["tree"][served["decisions"][-1]["node"]]["depth"]
         assert int(svg.get_attribute("data-pursuing")) + int(svg.get_attribute("data-deprecated")) == len(served["tree"]) - 1
         counts = browser.execute_script(
             "return ['.gold', '.goal', '.pursue', '.deprecated', '.move', '.start', '.here']"

@@ -30,8 +30,8 @@ from ..data import DataDir
 DEPARTURE_BUCKETS = ("1", "2", "3", "4", "5", "6+", "never")
 # words naming places an instruction mentions, beside the object names of the data's own annotations
 ROOM_WORDS = frozenset("""bathroom bedroom closet corridor den dining door doorway entrance entryway foyer garage
-hall hallway kitchen landing laundry living lobby lounge office pantry patio porch room stair stairs staircase
-steps terrace toilet balcony deck gym library""".split())
+hall hallway kitchen landing laundry living lobby lounge office pantry patio porch room stair staircase step
+terrace toilet balcony deck gym library""".split())
 LONG_TRAJECTORY_STEPS = 6  # "trajectories longer than 6 steps"
 LONG_INSTRUCTION_FRACTION = 0.2  # "the top 20% longest instructions"
 
@@ -137,7 +137,7 @@ def sub_splits(data: DataDir, split: str, records: list[dict]) -> dict:
         raise ValueError(f"sub-splits of split {split!r}: no scored episodes")
     episodes = {e.instr_id: e for e in data.episodes(split)}
     eps = [episodes[r["instr_id"]] for r in records]
-    nouns = noun_vocabulary(data, sorted({e.scan for e in eps}))
+    nouns = noun_vocabulary(data, sorted({e.scan for e in episodes.values()}))
     lengths = sorted((len(_words(e.instruction)) for e in episodes.values()), reverse=True)
     cut = lengths[max(0, math.ceil(LONG_INSTRUCTION_FRACTION * len(lengths)) - 1)]
     members = {"all": [True] * len(eps),

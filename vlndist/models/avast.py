@@ -387,6 +387,7 @@ class AVAST(Policy):
         f_feat, f_angle = (alpha.unsqueeze(-2) @ pano).squeeze(-2), (alpha.unsqueeze(-2) @ view_angle).squeeze(-2)
         m = torch.tanh(self.mem_write(torch.cat([f_feat, tile_angle(f_angle, self.config.angle_reps), text], -1)))
         S = slots.shape[1]
+        count = count.round().clamp(0, S)  # a state from outside (a client's /v1/act state) stays in range
         full = count >= S
         slots = torch.where(full[:, None, None], torch.roll(slots, -1, dims=1), slots)
         at = count.clamp(max=S - 1).long()

@@ -111,6 +111,7 @@ class GraphEpisodes:
                               "action": action, "stop": chosen["stop"], "candidate": chosen,
                               "walk": self.walk(obs, action), "candidates": cands})
             obs, _, done, finished = env.step(np.array([action], dtype=np.int64))
+            decisions[-1]["node"] = int(env.ptr[0])  # the tree node the agent stands on after the move
             if done[0]:
                 break
         rec = finished.records()[0]

@@ -107,16 +107,19 @@
 
   // --- an episode as moves on a trajectory tree ---------------------------------------------------------
   // S.tree: nodes {viewpoint, parent} (node 0 the start); each move k has the agent's node after it
-  // (S.moves[k].node) and the viewpoints it walks. A policy run brings the server's tree (every move adds
-  // one node: x reached via y); a results file brings only the walk, read as a tree: a hop to the viewpoint
-  // of the current node's parent goes back up, any other hop adds a child.
+  // (S.moves[k].node) and the viewpoints it walks. A policy run brings the server's tree and each decision's
+  // node; a results file brings only the walk, read as a tree: a hop to the viewpoint
+  // of the current node's parent goes back up, a hop to one of its children goes down that branch, any other
+  // hop adds a child (as the env grows its tree).
   function treeFromWalk(vps) {
     const nodes = [{ viewpoint: vps[0], parent: -1 }], moves = [];
     let at = 0;
     for (let i = 1; i < vps.length; i++) {
       if (vps[i] === vps[i - 1]) continue;
       const up = nodes[at].parent;
+      const child = nodes.findIndex((n) => n.parent === at && n.viewpoint === vps[i]);
       if (up >= 0 && nodes[up].viewpoint === vps[i]) at = up;
+      else if (child >= 0) at = child;  // back down a branch already walked
       else { nodes.push({ viewpoint: vps[i], parent: at }); at = nodes.length - 1; }
       moves.push({ walk: [vps[i]], stop: false, node: at });
     }
@@ -225,8 +228,13 @@
     drawGraph(S.graph);
   }
   async function loadSplit(split) {
-    const page = await api(`v1/episodes?split=${encodeURIComponent(split)}&limit=1000`);
-    S.episodes = page.episodes;
+    const base = `v1/episodes?split=${encodeURIComponent(split)}&limit=1000`;
+    let page = await api(base);
+    S.episodes = page.episodes.slice();
+    while (S.episodes.length < page.total && page.episodes.length) {  // every page: a results file may name any
+      page = await api(`${base}&offset=${S.episodes.length}`);
+      S.episodes.push(...page.episodes);
+    }
     const sel = $("episode");
     sel.innerHTML = "";
     for (const e of S.episodes) {
@@ -235,7 +243,7 @@
       o.textContent = `${e.instr_id}: ${e.instruction.slice(0, 50)}`;
       sel.appendChild(o);
     }
-    status(`${page.total} episodes in ${split}` + (page.total > S.episodes.length ? ` (first ${S.episodes.length})` : ""));
+    status(`${S.episodes.length} episodes in ${split}`);
     if (S.episodes.length) await pickEpisode(S.episodes[0].instr_id);
   }
   async function pickEpisode(id) {
@@ -258,9 +266,7 @@
     status("running the policy...");
     await loadScan(body.scan);
     const ans = await api("v1/navigate", body);
-    let node = 0;
-    const moves = ans.decisions.map((d) => ({ walk: d.walk, stop: d.stop, p: d.candidate.probability,
-                                              node: d.stop ? node : ++node }));
+    const moves = ans.decisions.map((d) => ({ walk: d.walk, stop: d.stop, p: d.candidate.probability, node: d.node }));
     S.source = "policy";
     show(ans.tree.map((n) => ({ viewpoint: n.viewpoint, parent: n.parent })), moves, body.viewpoint, 0);
     status(`${ans.steps} decisions (${ans.action_space} space), stopped at ${ans.stop_viewpoint}`);
