@@ -2,7 +2,8 @@
 
     python -m benchmarks.memory_dagger_ablation [--config synthetic_ast_dagger.yaml] [--bc-updates N]
         [--dagger-updates N] [--contrastive-updates N] [--seeds 0 1 2] [--split val_unseen] [--threads 1]
-        [--variants bc dagger memory contrastive] [--out DIR] [--set key=value ...] [--quick]
+        [--variants bc bc-memory bc-contrastive dagger memory contrastive] [--out DIR] [--set key=value ...]
+        [--quick]
 
 The three methods of "11-777 Vision Language Navigation R2R" (external memory, contrastive alignment and
 DAgger), each measured against the policy it adds to, every variant trained for the same navigation updates
@@ -14,7 +15,8 @@ of ``--split``:
   oracle (the get-back path's next viewpoint when off the gold path; section 3.3);
 - ``memory``: ``dagger`` with the external memory (``model_config.memory: true``; section 3.1);
 - ``contrastive``: ``--contrastive-updates`` of alignment pre-training, then ``dagger`` reading the joint
-  representation (``model_config.alignment: true``; section 3.2).
+  representation (``model_config.alignment: true``; section 3.2);
+- ``bc-memory``, ``bc-contrastive``: the same two additions to ``bc``.
 
 Printed per variant, mean +- standard error over the seeds: SR, SPL, TL, the repeated-error rate (Table 2),
 TL on the long-trajectory and repeated-entity sub-datasets (Table 3), the get-back rate (Table 7), the
@@ -47,16 +49,17 @@ def variant_keys(name: str, model_config: dict, bc: int, dagger: int, contrastiv
     bc_phase = f"{{algo: bc, updates: {bc}}}"
     dagger_phase = f"{{algo: dagger, updates: {dagger}, beta0: 0.0, beta_min: 0.0}}"
     mc = dict(model_config)
-    if name == "bc":
-        phases = [f"{{algo: bc, updates: {bc + dagger}}}"]
-    elif name in ("dagger", "memory"):
-        phases = [bc_phase, dagger_phase]
-        mc["memory"] = name == "memory"
-    elif name == "contrastive":
-        phases = [f"{{algo: contrastive, updates: {contrastive}}}", bc_phase, dagger_phase]
+    first, _, extra = name.partition("-")
+    if first not in ("bc", "dagger", "memory", "contrastive") or extra not in ("", "memory", "contrastive") \
+            or (extra and first != "bc"):
+        raise ValueError(f"unknown variant {name!r} (bc, bc-memory, bc-contrastive, dagger, memory, contrastive)")
+    method = extra or (first if first in ("memory", "contrastive") else "")
+    phases = [f"{{algo: bc, updates: {bc + dagger}}}"] if first == "bc" else [bc_phase, dagger_phase]
+    if method == "memory":
+        mc["memory"] = True
+    elif method == "contrastive":
+        phases = [f"{{algo: contrastive, updates: {contrastive}}}"] + phases
         mc["alignment"] = True
-    else:
-        raise ValueError(f"unknown variant {name!r} (bc, dagger, memory, contrastive)")
     inline = ", ".join(f"{k}: {json.dumps(v)}" for k, v in mc.items())
     return [f"phases=[{', '.join(phases)}]", f"model_config={{{inline}}}"]
 
