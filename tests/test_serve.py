@@ -428,7 +428,8 @@ def test_ray_serve_from_deploy_config(run_dir, episode, monkeypatch):
         assert traj == nav["trajectory"]
         a = srv.call("POST", "/v1/act", start_body(episode)).json()
         v, p, t = a["state"].split(".")
-        r = srv.call("POST", "/v1/act", {"state": f"{v}.{p}.{t[::-1]}"})
+        wrong = t[:5] + ("A" if t[5] != "A" else "B") + t[6:]  # another tag, still canonical base64url
+        r = srv.call("POST", "/v1/act", {"state": f"{v}.{p}.{wrong}"})
         assert r.status_code == 403 and r.json()["error"]["field"] == "state"
         r = srv.call("POST", "/v1/navigate", {**start_body(episode), "viewpoint": "nowhere"})
         assert r.status_code == 422 and r.json()["error"]["field"] == "viewpoint"
