@@ -522,16 +522,17 @@ def test_a_hung_rollout_worker_is_killed_after_the_sample_timeout_replaced_and_c
     monkeypatch.setattr(remote, "RolloutActor", HangsOnce)  # what make_rollout_actor wraps
     out = tmp_path / "hung"
     config = load_config(ROOT / "configs" / "smoke.yaml", SMALL + [
-        "sample_timeout_s=5", "phases=[{algo: bc, updates: 6}, {algo: reinforce, updates: 10}]"])
+        # long enough that the run outlasts the timeout on a fast machine too (the other worker alone can feed it)
+        "sample_timeout_s=3", "phases=[{algo: bc, updates: 6}, {algo: reinforce, updates: 60}]"])
     t = time.time()
     train_distributed(config, out)
     assert time.time() - t < 240
     said = capsys.readouterr().out
-    assert "rollout worker 0 failed (no fragment within sample_timeout_s=5 s: hung, killed)" in said, said[-3000:]
+    assert "rollout worker 0 failed (no fragment within sample_timeout_s=3 s: hung, killed)" in said, said[-3000:]
     assert "rollout worker 0 replaced by a new actor" in said
     _, run = mlflow_run(out)
     assert run.info.status == "FINISHED" and run.data.metrics["workers/restarts"] >= 1
-    assert (out / "checkpoints" / "step-15").is_dir()  # the whole schedule ran
+    assert (out / "checkpoints" / "step-65").is_dir()  # the whole schedule ran (6 + 60 updates)
 
 
 def _kill_evaluator(name: str, done: threading.Event, report: dict) -> None:
