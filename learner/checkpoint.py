@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from vlndist.data.errors import WriteError
-from vlndist.data.paths import atomic_write_bytes
+from vlndist.data.paths import atomic_write_bytes, fsync_dir
 from vlndist.replay import RecurrentReplay
 
 if TYPE_CHECKING:
@@ -61,17 +61,6 @@ def _sha256(path: Path) -> str:
             h.update(chunk)
         os.fsync(f.fileno())  # the data is on disk before the manifest says it is complete
     return h.hexdigest()
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError:  # some filesystems cannot fsync a directory; the rename itself is still atomic
-        pass
 
 
 def write_manifest(directory: Path) -> None:
@@ -137,13 +126,13 @@ def save_checkpoint(run: Path, step: int, learner: Learner, state: dict, keep: i
                 "best_sr": state["best_sr"], "mlflow_run_id": state["run_id"], "episodes": state["episodes"]}
         (tmp / "state.json").write_text(json.dumps(meta))
         write_manifest(tmp)
-        _fsync_dir(tmp)
+        fsync_dir(tmp)
         if final.exists():  # a checkpoint of this step already (a corrupt one a resumed run skipped): replaced
             if replaced.exists():
                 shutil.rmtree(replaced)
             os.replace(final, replaced)
         os.replace(tmp, final)
-        _fsync_dir(root)
+        fsync_dir(root)
     except OSError as e:
         shutil.rmtree(tmp, ignore_errors=True)
         if replaced.exists() and not final.exists():

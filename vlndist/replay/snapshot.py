@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from ..data.paths import fsync_dir
 from .codec import malformed_as_value_error, seal, unseal
 
 SNAPSHOT_VERSION = 1
@@ -62,14 +63,7 @@ def write_atomic(path, data: bytes) -> Path:
     finally:
         if tmp.exists():
             tmp.unlink()
-    try:
-        fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError:  # some filesystems cannot fsync a directory; the rename itself is still atomic
-        pass
+    fsync_dir(path.parent)
     return path
 
 
