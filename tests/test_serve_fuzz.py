@@ -421,7 +421,10 @@ def test_hostile_body_is_refused_fast_and_healthz_stays_fast(served, encoding):
 
     prober = threading.Thread(target=probe, daemon=True)
     prober.start()
-    time.sleep(0.1)
+    deadline = time.monotonic() + 10
+    while not timings:  # the prober is answered once before the hostile body goes out
+        assert time.monotonic() < deadline, "no /healthz answer within 10 s"
+        time.sleep(0.005)
     refusals, session = [], requests.Session()
     headers = {"Content-Type": ctype, "Authorization": f"Bearer {TOKEN}"}
     try:
